@@ -1,0 +1,1 @@
+"""Datasets: the InOutDoor-Sim generator, dataset loading and modality encoders."""

@@ -1,0 +1,282 @@
+"""Write an InOutDoor-Sim dataset folder: PNG frames streamed to disk and one COCO annotations.json.
+
+Layout (see docs/dataset.md):
+
+    DIR/annotations.json            COCO, with adafuse's extra fields
+    DIR/rgb/<seq>/<frame>.png       8-bit RGB
+    DIR/depth/<seq>/<frame>.png     16-bit depth in millimetres, 0 = no reading
+    DIR/synth_config.json           the resolved generator settings
+    DIR/contact_sheet.png           sample frames per condition
+
+The dataset is built in a hidden sibling folder and moved into place at the end, so an
+interrupted run never leaves a half-written dataset under the requested name.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import shutil
+import tempfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+from tqdm import tqdm
+
+from adafuse.core.errors import AdafuseError
+from adafuse.data.synth.frames import CONDITIONS, GroundTruthPolicy, generate_frames
+from adafuse.data.synth.geometry import Intrinsics
+from adafuse.data.synth.sequences import FPS, PRESETS, SEQUENCES
+
+GENERATOR_NAME = "adafuse.synth"
+DATASET_NAME = "InOutDoor-Sim"
+FORMAT_VERSION = 1
+_PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """Everything that determines the dataset's bytes."""
+
+    preset: str
+    seed: int
+    frames: tuple[int, ...]  # per sequence
+    frame_step: int
+    width: int
+    height: int
+
+    @classmethod
+    def resolve(cls, preset: str = "default", seed: int = 0, frames: int | None = None,
+                size: tuple[int, int] | None = None) -> SynthConfig:
+        if preset not in PRESETS:
+            raise AdafuseError(
+                f"unknown preset {preset!r}; choose one of: {', '.join(PRESETS)}")
+        if seed < 0:
+            raise AdafuseError(f"--seed must be >= 0, got {seed}")
+        p = PRESETS[preset]
+        per_seq = p.frames
+        if frames is not None:
+            if frames < len(SEQUENCES):
+                raise AdafuseError(
+                    f"--frames must be at least {len(SEQUENCES)} (one per sequence), got {frames}")
+            # Keep the preset's proportions between sequences.
+            total = sum(p.frames)
+            per_seq = tuple(max(1, round(frames * f / total)) for f in p.frames)
+            per_seq = per_seq[:-1] + (frames - sum(per_seq[:-1]),)
+        width, height = size if size is not None else (p.width, p.height)
+        if width < 64 or height < 48 or width > 4096 or height > 4096:
+            raise AdafuseError(f"--size must be between 64x48 and 4096x4096, got {width}x{height}")
+        return cls(preset, seed, tuple(int(n) for n in per_seq), p.frame_step, width, height)
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise AdafuseError(f"--size must look like 640x480, got {text!r}") from None
+    return w, h
+
+
+def _check_output(out: Path, overwrite: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise AdafuseError(f"{out} exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()):
+        if not overwrite:
+            raise AdafuseError(f"{out} is not empty; pass --overwrite to replace it")
+        if not (out / "synth_config.json").is_file():
+            # --overwrite replaces a dataset this command wrote, never an arbitrary folder.
+            raise AdafuseError(
+                f"{out} is not empty and does not hold an InOutDoor-Sim dataset "
+                "(no synth_config.json); refusing to replace it even with --overwrite")
+    parent = out.resolve().parent
+    if not parent.exists():
+        raise AdafuseError(f"the parent folder of {out} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise AdafuseError(f"cannot write to {parent}")
+
+
+def _write_sequence(job: tuple) -> tuple[str, int]:
+    """Worker: render one sequence into ``root``; records go to JSON-lines files."""
+    root, cfg_dict, seq_index, counter = job
+    cfg = SynthConfig(**{**cfg_dict, "frames": tuple(cfg_dict["frames"])})
+    spec = SEQUENCES[seq_index]
+    k = Intrinsics.kinect_like(cfg.width, cfg.height)
+    root = Path(root)
+    (root / "rgb" / spec.name).mkdir(parents=True, exist_ok=True)
+    (root / "depth" / spec.name).mkdir(parents=True, exist_ok=True)
+    records = root / "_records" / f"{spec.name}.jsonl"
+    with open(records, "w") as fh:
+        frames = generate_frames(spec, cfg.frames[seq_index], cfg.frame_step, k, cfg.seed,
+                                 seq_index)
+        for frame in frames:
+            stem = f"{frame.index:06d}.png"
+            rgb_rel = f"rgb/{spec.name}/{stem}"
+            depth_rel = f"depth/{spec.name}/{stem}"
+            cv2.imwrite(str(root / rgb_rel), frame.rgb[..., ::-1], _PNG)
+            cv2.imwrite(str(root / depth_rel), frame.depth_mm, _PNG)
+            fh.write(json.dumps({
+                "sequence": spec.name, "frame_index": frame.index, "timestamp": frame.timestamp,
+                "rgb": rgb_rel, "depth": depth_rel, "conditions": frame.conditions,
+                "people": frame.people,
+            }) + "\n")
+            if counter is not None:
+                with counter.get_lock():
+                    counter.value += 1
+    return spec.name, cfg.frames[seq_index]
+
+
+def generate_dataset(out: str | Path, cfg: SynthConfig, overwrite: bool = False,
+                     workers: int | None = None, progress: bool = True,
+                     contact_sheet: bool = True) -> Path:
+    """Build the dataset described by ``cfg`` into ``out`` and return its annotations path."""
+    out = Path(out)
+    _check_output(out, overwrite)
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.resolve().parent))
+    try:
+        (staging / "_records").mkdir()
+        workers = workers or min(len(SEQUENCES), os.cpu_count() or 1)
+        total = sum(cfg.frames)
+        cfg_dict = asdict(cfg)
+        bar = tqdm(total=total, desc="synth", unit="frame", disable=not progress)
+        # The longest sequences first, so the pool finishes them together.
+        order = sorted(range(len(SEQUENCES)), key=lambda i: -cfg.frames[i])
+        if workers <= 1:
+            for i in order:
+                _write_sequence((str(staging), cfg_dict, i, None))
+                bar.update(cfg.frames[i])
+        else:
+            ctx = mp.get_context("spawn")  # fork is unsafe with threads in torch/cv2/numba
+            counter = ctx.Value("i", 0)
+            with ctx.Pool(workers, initializer=_init_worker, initargs=(counter,)) as pool:
+                pending = pool.map_async(_write_sequence_shared,
+                                         [(str(staging), cfg_dict, i) for i in order])
+                while not pending.ready():
+                    pending.wait(0.25)
+                    bar.update(counter.value - bar.n)
+                pending.get()  # re-raises a worker's exception
+                bar.update(total - bar.n)
+        bar.close()
+        _write_annotations(staging, cfg)
+        shutil.rmtree(staging / "_records")
+        (staging / "synth_config.json").write_text(
+            json.dumps({"generator": GENERATOR_NAME, "format_version": FORMAT_VERSION,
+                        **cfg_dict}, indent=2) + "\n")
+        if contact_sheet:
+            from adafuse.data.contact_sheet import write_contact_sheet
+
+            write_contact_sheet(staging / "annotations.json", staging / "contact_sheet.png")
+        if out.exists():
+            shutil.rmtree(out)
+        staging.rename(out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return out / "annotations.json"
+
+
+_COUNTER = None
+
+
+def _init_worker(counter) -> None:
+    global _COUNTER
+    _COUNTER = counter
+
+
+def _write_sequence_shared(job: tuple) -> tuple[str, int]:
+    return _write_sequence((*job, _COUNTER))
+
+
+def _write_annotations(root: Path, cfg: SynthConfig) -> None:
+    """Stream the per-sequence records into one COCO file, in sequence then frame order."""
+    k = Intrinsics.kinect_like(cfg.width, cfg.height)
+    splits: dict[str, list[str]] = {}
+    for spec in SEQUENCES:
+        splits.setdefault(spec.split, []).append(spec.name)
+    header = {
+        "info": {"description": f"{DATASET_NAME}: synthetic changing-conditions RGB-D people",
+                 "version": FORMAT_VERSION, "generator": GENERATOR_NAME, "seed": cfg.seed,
+                 "preset": cfg.preset, "fps": FPS / cfg.frame_step},
+        "licenses": [],
+        "categories": [{"id": 1, "name": "person", "supercategory": "person"}],
+        "modalities": {"rgb": {"folder": "rgb", "encoding": "png, 8-bit RGB"},
+                       "depth": {"folder": "depth",
+                                 "encoding": "png, 16-bit millimetres, 0 = no reading"}},
+        "intrinsics": {"width": k.width, "height": k.height, "fx": k.fx, "fy": k.fy,
+                       "cx": k.cx, "cy": k.cy},
+        "splits": splits,
+        "condition_labels": list(CONDITIONS),
+        "ignore_policy": asdict(GroundTruthPolicy()),
+    }
+    image_id = ann_id = 0
+    split_of = {spec.name: spec.split for spec in SEQUENCES}
+    with open(root / "annotations.json", "w") as out, \
+            open(root / "_records" / "annotations.jsonl", "w") as anns:
+        body = json.dumps(header)[:-1]
+        out.write(body + ', "images": [')
+        first = True
+        for spec in SEQUENCES:
+            with open(root / "_records" / f"{spec.name}.jsonl") as fh:
+                for line in fh:
+                    rec = json.loads(line)
+                    image_id += 1
+                    image = {
+                        "id": image_id, "file_name": rec["rgb"], "width": k.width,
+                        "height": k.height, "sequence": rec["sequence"],
+                        "frame_index": rec["frame_index"], "timestamp": rec["timestamp"],
+                        "split": split_of[rec["sequence"]],
+                        "modalities": {"rgb": rec["rgb"], "depth": rec["depth"]},
+                        "conditions": rec["conditions"],
+                    }
+                    out.write(("" if first else ",") + json.dumps(image))
+                    first = False
+                    for person in rec["people"]:
+                        ann_id += 1
+                        x0, y0, x1, y1 = person.pop("bbox_xyxy")
+                        anns.write(json.dumps({
+                            "id": ann_id, "image_id": image_id, "category_id": 1,
+                            "bbox": [x0, y0, x1 - x0, y1 - y0], "area": (x1 - x0) * (y1 - y0),
+                            "iscrowd": 0, **person,
+                        }) + "\n")
+        out.write('], "annotations": [')
+        anns.close()
+        with open(root / "_records" / "annotations.jsonl") as fh:
+            for i, line in enumerate(fh):
+                out.write(("," if i else "") + line.rstrip("\n"))
+        out.write("]}\n")
+
+
+def load_annotations(path: str | Path) -> dict:
+    """Read annotations.json with a clear error for a missing or malformed file."""
+    path = Path(path)
+    if not path.is_file():
+        raise AdafuseError(f"{path}: no such annotations file")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise AdafuseError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    for key in ("images", "annotations", "categories"):
+        if key not in data:
+            raise AdafuseError(f"{path}: missing the COCO key {key!r}")
+    return data
+
+
+def condition_counts(data: dict) -> dict[str, dict[str, int]]:
+    """split -> condition label -> number of frames."""
+    out: dict[str, dict[str, int]] = {}
+    for img in data["images"]:
+        d = out.setdefault(img["split"], {c: 0 for c in CONDITIONS})
+        d[img["conditions"]["label"]] += 1
+    return out
+
+
+def summarize(data: dict) -> str:
+    """A few lines describing a dataset: frames and people per split and condition."""
+    n_people = len(data["annotations"])
+    n_ignored = sum(1 for a in data["annotations"] if a.get("ignore"))
+    lines = [f"{len(data['images'])} frames, {n_people} people boxes ({n_ignored} ignored)"]
+    for split, counts in condition_counts(data).items():
+        parts = ", ".join(f"{c} {n}" for c, n in counts.items())
+        lines.append(f"  {split:5s}: {parts}")
+    return "\n".join(lines)

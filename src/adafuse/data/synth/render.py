@@ -1,0 +1,134 @@
+"""Z-buffered ray casting of a list of scene objects into per-pixel geometry buffers.
+
+The buffers hold what both sensor models need: depth, normal, albedo, infrared reflectivity,
+lighting zone, world position and which person (if any) owns the pixel. People are also
+measured whole (amodal) on a padded canvas, so the ground truth can say how much of each person
+is hidden by other objects or cut by the image border.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from adafuse.data.synth.geometry import CastTarget, Pose, RayGrid, screen_bounds
+
+ZONE_INDOOR, ZONE_OUTDOOR, ZONE_SKY = 0, 1, 2
+
+
+@dataclass
+class SceneObject:
+    """One primitive with its material; ``person`` >= 0 marks a body part of that person."""
+
+    shape: object  # a geometry primitive with corners() and intersect()
+    material: object  # a Material or PosterMaterial with shade() and zone
+    person: int = -1
+
+
+@dataclass
+class GeometryBuffers:
+    """Per-pixel results of a render at image size (H, W).
+
+    depth: (H, W) float32 metres along the optical axis, np.inf where nothing was hit (sky).
+    normal: (H, W, 3) unit world normals. albedo: (H, W, 3) linear. ir: (H, W) reflectivity.
+    zone: (H, W) int8 (ZONE_*). world: (H, W, 3) hit points. person: (H, W) int16, -1 = none.
+    amodal: person -> (pixels of the whole person on the padded canvas, of them inside image).
+    """
+
+    depth: np.ndarray
+    normal: np.ndarray
+    albedo: np.ndarray
+    ir: np.ndarray
+    zone: np.ndarray
+    world: np.ndarray
+    person: np.ndarray
+    rays_world: np.ndarray  # (H, W, 3) world ray directions (camera z component 1)
+    ray_length: np.ndarray  # (H, W) their Euclidean lengths
+    amodal: dict[int, tuple[int, int]]
+    amodal_boxes: dict[int, tuple[int, int, int, int]]
+
+
+def render(objects: list[SceneObject], pose: Pose, grid: RayGrid) -> GeometryBuffers:
+    """Ray-cast ``objects`` from ``pose``; shade only the pixels that stay visible."""
+    k = grid.intrinsics
+    h, w = k.height, k.width
+    win_y, win_x = grid.image_window()
+    tgt = CastTarget(
+        rotation=np.ascontiguousarray(pose.rotation, np.float64),
+        origin=np.asarray(pose.position, np.float64),
+        inv_f=np.array([1.0 / k.fx, 1.0 / k.fy, k.cx, k.cy]),
+        margin=(grid.margin_x, grid.margin_y),
+        depth=np.full((h, w), np.inf, np.float32),
+        normal=np.zeros((h, w, 3), np.float32),
+        index=np.full((h, w), -1, np.int32),
+        stamp=np.full(grid.padded_shape, -1, np.int32),
+        amodal=np.zeros(6, np.int64),
+    )
+    amodal: dict[int, tuple[int, int]] = {}
+    amodal_boxes: dict[int, tuple[int, int, int, int]] = {}
+    current_person = None
+    for i, obj in enumerate(objects):
+        is_person = obj.person >= 0
+        if is_person and obj.person != current_person:
+            _store_amodal(tgt, current_person, amodal, amodal_boxes, grid)
+            current_person = obj.person
+            tgt.amodal[:] = (0, 0, 1 << 30, 1 << 30, -1, -1)
+        bounds = screen_bounds(obj.shape.corners(), pose, grid, clip_to_image=not is_person)
+        if bounds is None:
+            continue
+        obj.shape.cast(tgt, bounds, i, obj.person if is_person else -1)
+    _store_amodal(tgt, current_person, amodal, amodal_boxes, grid)
+
+    rays_img = (grid.rays_camera[win_y, win_x] @ pose.rotation.T.astype(np.float32)).astype(
+        np.float32)
+    depth = tgt.depth
+    finite = np.isfinite(depth)
+    world = tgt.origin.astype(np.float32) + np.where(finite, depth, 0.0)[..., None] * rays_img
+
+    # Per-object tables, with a sentinel row 0 for "nothing hit" (the sky).
+    materials: list = []
+    material_index: dict[int, int] = {}
+    mat_of_obj = np.zeros(len(objects) + 1, np.int32)
+    zone_of_obj = np.full(len(objects) + 1, ZONE_SKY, np.int8)
+    person_of_obj = np.full(len(objects) + 1, -1, np.int16)
+    for i, obj in enumerate(objects):
+        key = id(obj.material)
+        if key not in material_index:
+            material_index[key] = len(materials) + 1
+            materials.append(obj.material)
+        mat_of_obj[i + 1] = material_index[key]
+        zone_of_obj[i + 1] = obj.material.zone
+        person_of_obj[i + 1] = obj.person
+    owner = tgt.index + 1
+    zone = zone_of_obj[owner]
+    person = person_of_obj[owner]
+
+    # Deferred shading: one texture evaluation per material over the pixels it owns.
+    albedo = np.zeros((h, w, 3), np.float32)
+    ir = np.zeros((h, w), np.float32)
+    mat = mat_of_obj[owner].ravel()
+    order = np.argsort(mat, kind="stable")
+    ids, starts = np.unique(mat[order], return_index=True)
+    ends = np.append(starts[1:], len(order))
+    world_flat = world.reshape(-1, 3)
+    albedo_flat, ir_flat = albedo.reshape(-1, 3), ir.ravel()
+    for m, s, e in zip(ids, starts, ends, strict=True):
+        if m == 0:
+            continue
+        pix = order[s:e]
+        albedo_flat[pix], ir_flat[pix] = materials[m - 1].shade(world_flat[pix])
+    return GeometryBuffers(
+        depth=depth, normal=tgt.normal, albedo=albedo, ir=ir, zone=zone, world=world,
+        person=person, rays_world=rays_img, ray_length=grid.ray_length, amodal=amodal, amodal_boxes=amodal_boxes,
+    )
+
+
+def _store_amodal(tgt: CastTarget, pid: int | None, amodal: dict, boxes: dict,
+                  grid: RayGrid) -> None:
+    """Record the finished person's amodal pixel counts and box (in image coordinates)."""
+    if pid is None or tgt.amodal[0] == 0:
+        return
+    total, inside, x0, y0, x1, y1 = (int(v) for v in tgt.amodal)
+    amodal[pid] = (total, inside)
+    boxes[pid] = (x0 - grid.margin_x, y0 - grid.margin_y, x1 - grid.margin_x, y1 - grid.margin_y)
