@@ -1,4 +1,4 @@
-"""A contact sheet of a dataset: sample frames per condition, RGB beside colourised depth, with boxes.
+"""A dataset's contact sheet: frames per condition, RGB beside colourised depth, with boxes.
 
 Green boxes are people that count; orange boxes are ignored people (partially occluded,
 truncated or tiny: neither reward nor penalty).

@@ -43,7 +43,7 @@ class SynthConfig:
     preset: str
     seed: int
     frames: tuple[int, ...]  # per sequence
-    frame_step: int
+    frame_steps: tuple[int, ...]  # per sequence: keep every n-th frame of the 30 Hz stream
     width: int
     height: int
 
@@ -57,6 +57,7 @@ class SynthConfig:
             raise AdafuseError(f"--seed must be >= 0, got {seed}")
         p = PRESETS[preset]
         per_seq = p.frames
+        steps = (p.frame_step,) * len(p.frames)
         if frames is not None:
             if frames < len(SEQUENCES):
                 raise AdafuseError(
@@ -65,10 +66,14 @@ class SynthConfig:
             total = sum(p.frames)
             per_seq = tuple(max(1, round(frames * f / total)) for f in p.frames)
             per_seq = per_seq[:-1] + (frames - sum(per_seq[:-1]),)
+            # Same route and the same conditions, sampled more or less densely.
+            steps = tuple(max(1, (f * p.frame_step) // n) for f, n in zip(p.frames, per_seq,
+                                                                          strict=True))
         width, height = size if size is not None else (p.width, p.height)
         if width < 64 or height < 48 or width > 4096 or height > 4096:
             raise AdafuseError(f"--size must be between 64x48 and 4096x4096, got {width}x{height}")
-        return cls(preset, seed, tuple(int(n) for n in per_seq), p.frame_step, width, height)
+        return cls(preset, seed, tuple(int(n) for n in per_seq), tuple(int(s) for s in steps),
+                   width, height)
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -91,8 +96,8 @@ def _check_output(out: Path, overwrite: bool) -> None:
                 f"{out} is not empty and does not hold an InOutDoor-Sim dataset "
                 "(no synth_config.json); refusing to replace it even with --overwrite")
     parent = out.resolve().parent
-    if not parent.exists():
-        raise AdafuseError(f"the parent folder of {out} does not exist")
+    if not parent.is_dir():
+        raise AdafuseError(f"the parent folder of {out} does not exist or is not a folder")
     if not os.access(parent, os.W_OK):
         raise AdafuseError(f"cannot write to {parent}")
 
@@ -100,7 +105,8 @@ def _check_output(out: Path, overwrite: bool) -> None:
 def _write_sequence(job: tuple) -> tuple[str, int]:
     """Worker: render one sequence into ``root``; records go to JSON-lines files."""
     root, cfg_dict, seq_index, counter = job
-    cfg = SynthConfig(**{**cfg_dict, "frames": tuple(cfg_dict["frames"])})
+    cfg = SynthConfig(**{**cfg_dict, "frames": tuple(cfg_dict["frames"]),
+                         "frame_steps": tuple(cfg_dict["frame_steps"])})
     spec = SEQUENCES[seq_index]
     k = Intrinsics.kinect_like(cfg.width, cfg.height)
     root = Path(root)
@@ -108,8 +114,8 @@ def _write_sequence(job: tuple) -> tuple[str, int]:
     (root / "depth" / spec.name).mkdir(parents=True, exist_ok=True)
     records = root / "_records" / f"{spec.name}.jsonl"
     with open(records, "w") as fh:
-        frames = generate_frames(spec, cfg.frames[seq_index], cfg.frame_step, k, cfg.seed,
-                                 seq_index)
+        frames = generate_frames(spec, cfg.frames[seq_index], cfg.frame_steps[seq_index], k,
+                                 cfg.seed, seq_index)
         for frame in frames:
             stem = f"{frame.index:06d}.png"
             rgb_rel = f"rgb/{spec.name}/{stem}"
@@ -197,7 +203,9 @@ def _write_annotations(root: Path, cfg: SynthConfig) -> None:
     header = {
         "info": {"description": f"{DATASET_NAME}: synthetic changing-conditions RGB-D people",
                  "version": FORMAT_VERSION, "generator": GENERATOR_NAME, "seed": cfg.seed,
-                 "preset": cfg.preset, "fps": FPS / cfg.frame_step},
+                 "preset": cfg.preset, "capture_fps": FPS,
+                 "frame_steps": dict(zip([s.name for s in SEQUENCES], cfg.frame_steps,
+                                         strict=True))},
         "licenses": [],
         "categories": [{"id": 1, "name": "person", "supercategory": "person"}],
         "modalities": {"rgb": {"folder": "rgb", "encoding": "png, 8-bit RGB"},

@@ -57,11 +57,14 @@ def sequence_lighting(spec: SequenceSpec, rng: np.random.Generator) -> dict:
     if spec.time_of_day == "midday":
         elevation = np.radians(rng.uniform(35, 55))
         azimuth = rng.uniform(-np.pi, np.pi)
-        return dict(sky_lux=float(rng.uniform(9000, 14000)), sun_lux=float(rng.uniform(50000, 70000)),
-                    sun_direction=np.array([np.cos(elevation) * np.cos(azimuth),
-                                            np.cos(elevation) * np.sin(azimuth), np.sin(elevation)]),
+        sun = np.array([np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth),
+                        np.sin(elevation)])
+        return dict(sky_lux=float(rng.uniform(9000, 14000)),
+                    sun_lux=float(rng.uniform(50000, 70000)), sun_direction=sun,
                     outdoor_tint=np.array([1.0, 1.0, 1.0], np.float32))
-    return dict(sky_lux=float(rng.uniform(30, 120)), sun_lux=0.0,
+    # Late dusk: the auto-exposure can still reach a normal image, but only with the longest
+    # exposure, so the street is noisier and blurs with every shake.
+    return dict(sky_lux=float(rng.uniform(10, 40)), sun_lux=0.0,
                 sun_direction=np.array([0.0, 0.0, 1.0]),
                 outdoor_tint=np.array([0.8, 0.95, 1.3], np.float32))
 

@@ -150,17 +150,16 @@ def _ray(r, inv_f, mx, my, px, py):
 
 @njit(cache=True, fastmath=True)
 def _keep(t, px, py, mx, my, depth, index, obj, stamp, stamp_val, amodal, normal, nx, ny, nz):
-    if stamp_val >= 0:
-        if stamp[py, px] != stamp_val:
-            stamp[py, px] = stamp_val
-            amodal[0] += 1
-            ix, iy = px - mx, py - my
-            if 0 <= ix < depth.shape[1] and 0 <= iy < depth.shape[0]:
-                amodal[1] += 1
-            amodal[2] = min(amodal[2], px)
-            amodal[3] = min(amodal[3], py)
-            amodal[4] = max(amodal[4], px + 1)
-            amodal[5] = max(amodal[5], py + 1)
+    if stamp_val >= 0 and stamp[py, px] != stamp_val:
+        stamp[py, px] = stamp_val
+        amodal[0] += 1
+        ix, iy = px - mx, py - my
+        if 0 <= ix < depth.shape[1] and 0 <= iy < depth.shape[0]:
+            amodal[1] += 1
+        amodal[2] = min(amodal[2], px)
+        amodal[3] = min(amodal[3], py)
+        amodal[4] = max(amodal[4], px + 1)
+        amodal[5] = max(amodal[5], py + 1)
     _keep_plain(t, px, py, mx, my, depth, index, obj, normal, nx, ny, nz)
 
 

@@ -1,4 +1,4 @@
-"""Surface materials: procedural albedo textures and the infrared reflectivity the depth sensor sees.
+"""Surface materials: procedural albedo textures and the infrared reflectivity depth sees.
 
 A texture maps hit points to linear-light albedo (N, 3) in [0, 1] and an infrared reflectivity
 (N,) in [0, 1]. Reflectivity drives the depth sensor's return signal: dark fabric, hair and glass

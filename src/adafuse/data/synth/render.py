@@ -120,7 +120,8 @@ def render(objects: list[SceneObject], pose: Pose, grid: RayGrid) -> GeometryBuf
         albedo_flat[pix], ir_flat[pix] = materials[m - 1].shade(world_flat[pix])
     return GeometryBuffers(
         depth=depth, normal=tgt.normal, albedo=albedo, ir=ir, zone=zone, world=world,
-        person=person, rays_world=rays_img, ray_length=grid.ray_length, amodal=amodal, amodal_boxes=amodal_boxes,
+        person=person, rays_world=rays_img, ray_length=grid.ray_length, amodal=amodal,
+        amodal_boxes=amodal_boxes,
     )
 
 

@@ -223,11 +223,13 @@ def capture_rgb(radiance: np.ndarray, cam: RGBCameraModel, state: ExposureState,
 
     blur = (focal_px * angular_velocity[0] * exposure, focal_px * angular_velocity[1] * exposure)
     blurred = motion_blur(radiance, blur)
-    electrons = np.minimum(blurred * np.float32(cam.sensitivity * exposure), cam.full_well)
+    electrons = blurred * np.float32(cam.sensitivity * exposure)
     noise = rng.standard_normal(electrons.shape, np.float32)
-    noisy = electrons + noise * np.sqrt(electrons + np.float32(cam.read_noise**2))
+    # The full well caps the collected charge, so saturated pixels come out flat (255).
+    noisy = np.minimum(electrons + noise * np.sqrt(electrons + np.float32(cam.read_noise**2)),
+                       np.float32(cam.full_well))
     # Grey-world white balance that removes most, not all, of the illuminant's colour cast.
-    means = electrons[::4, ::4].reshape(-1, 3).mean(axis=0) + 1e-6
+    means = np.minimum(electrons[::4, ::4], cam.full_well).reshape(-1, 3).mean(axis=0) + 1e-6
     wb = (means[1] / means) ** cam.awb_strength
     linear = np.clip(noisy * (wb * gain / cam.full_well).astype(np.float32), 0.0, 1.0)
     lut = _gamma_lut(cam.gamma)

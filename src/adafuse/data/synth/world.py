@@ -68,8 +68,8 @@ def _statue(rng: np.random.Generator, x: float, y: float, zone: int) -> list[Sce
     app.skin = app.hair = app.shirt = app.shirt2 = app.trousers = app.shoes = stone
     parts = body_parts(app, np.array([x, y + 0.0]), float(rng.uniform(0, 2 * np.pi)),
                        phase=float(rng.uniform(0, 6)), walking=True, person=-1, zone=zone)
-    base = SceneObject(AxisBox(np.array([x - 0.4, y - 0.4, 0.0]), np.array([x + 0.4, y + 0.4, 0.3])),
-                       Material(albedo=tuple(stone * 0.8), ir=0.5, zone=zone))
+    plinth = AxisBox(np.array([x - 0.4, y - 0.4, 0.0]), np.array([x + 0.4, y + 0.4, 0.3]))
+    base = SceneObject(plinth, Material(albedo=tuple(stone * 0.8), ir=0.5, zone=zone))
     for p in parts:  # stand the statue on its plinth
         p.shape.center = p.shape.center + np.array([0.0, 0.0, 0.3])
     return parts + [base]
@@ -143,8 +143,8 @@ def build_world(rng: np.random.Generator, y_start: float, y_end: float, door_y: 
 
     pid = 0
     ahead = 25.0  # people beyond the route's end are still visible from its last frames
-    if y_start < door_y:
-        y_hi = min(door_y - 0.5, y_end + ahead)
+    y_hi = min(door_y - 0.5, y_end + ahead)
+    if y_hi > y_start + 1.5:  # a corridor long enough to hold people
         n = max(1, int(rng.poisson(people_per_metre * (y_hi - y_start))))
         for _ in range(n):
             world.people.append(_walker(rng, pid, y_start + 1.0, y_hi, hw - 0.35, ZONE_INDOOR, 0.0))
@@ -283,8 +283,8 @@ def _add_street(rng: np.random.Generator, world: World, y0: float, y1: float) ->
                 hi = np.array([xc + 0.9, y + 4.3, 1.05])
                 s.append(SceneObject(AxisBox(lo, hi),
                                      Material(albedo=paint, ir=0.5, grain=0.02, zone=out)))
-                s.append(SceneObject(
-                    AxisBox(np.array([xc - 0.8, y + 1.2, 1.05]), np.array([xc + 0.8, y + 3.2, 1.5])),
-                    Material(albedo=(0.05, 0.06, 0.07), ir=0.01, zone=out)))
+                cabin = AxisBox(np.array([xc - 0.8, y + 1.2, 1.05]),
+                                np.array([xc + 0.8, y + 3.2, 1.5]))
+                s.append(SceneObject(cabin, Material(albedo=(0.05, 0.06, 0.07), ir=0.01, zone=out)))
                 y += 4.3
             y += rng.uniform(2.0, 7.0)
