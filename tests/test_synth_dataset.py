@@ -143,10 +143,17 @@ def test_non_empty_output_needs_overwrite_and_foreign_folders_are_kept(tmp_path,
     assert (out / "notes.txt").read_text() == "precious"
 
 
+def test_missing_parent_folders_are_created(tmp_path):
+    out = tmp_path / "new" / "deeper" / "ds"
+    generate_dataset(out, SynthConfig.resolve(preset="tiny", frames=4), progress=False,
+                     contact_sheet=False)
+    assert (out / "annotations.json").is_file()
+
+
 def test_unwritable_output_location(tmp_path):
     blocker = tmp_path / "a_file"
     blocker.write_text("")
-    with pytest.raises(AdafuseError, match="does not exist|not a folder"):
+    with pytest.raises(AdafuseError, match="cannot create the folder"):
         generate_dataset(blocker / "child", SynthConfig.resolve(preset="tiny"), progress=False)
     with pytest.raises(AdafuseError, match="not a folder"):
         generate_dataset(blocker, SynthConfig.resolve(preset="tiny"), progress=False)

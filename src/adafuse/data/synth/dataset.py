@@ -96,8 +96,10 @@ def _check_output(out: Path, overwrite: bool) -> None:
                 f"{out} is not empty and does not hold an InOutDoor-Sim dataset "
                 "(no synth_config.json); refusing to replace it even with --overwrite")
     parent = out.resolve().parent
-    if not parent.is_dir():
-        raise AdafuseError(f"the parent folder of {out} does not exist or is not a folder")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise AdafuseError(f"cannot create the folder {parent}: {exc.strerror}") from None
     if not os.access(parent, os.W_OK):
         raise AdafuseError(f"cannot write to {parent}")
 

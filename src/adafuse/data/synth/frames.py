@@ -64,7 +64,7 @@ def sequence_lighting(spec: SequenceSpec, rng: np.random.Generator) -> dict:
                     outdoor_tint=np.array([1.0, 1.0, 1.0], np.float32))
     # Late dusk: the auto-exposure can still reach a normal image, but only with the longest
     # exposure, so the street is noisier and blurs with every shake.
-    return dict(sky_lux=float(rng.uniform(10, 40)), sun_lux=0.0,
+    return dict(sky_lux=float(rng.uniform(4, 15)), sun_lux=0.0,
                 sun_direction=np.array([0.0, 0.0, 1.0]),
                 outdoor_tint=np.array([0.8, 0.95, 1.3], np.float32))
 
@@ -83,7 +83,7 @@ def generate_frames(spec: SequenceSpec, n_frames: int, frame_step: int,
     traj = Trajectory(spec, n_steps, world_rng)
     world: World = build_world(world_rng, y_start=float(traj.y.min()),
                                y_end=float(traj.y.max()), door_y=traj.door_y,
-                               people_per_metre=0.3)
+                               people_per_metre=0.22)
     light_const = sequence_lighting(spec, world_rng)
     dark_jitter = float(world_rng.uniform(0.5, 1.5))
     grid = RayGrid(intrinsics, margin_x=intrinsics.width // 2, margin_y=intrinsics.height // 2)

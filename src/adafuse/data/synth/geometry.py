@@ -185,7 +185,11 @@ def _cast_ellipsoid(r, o, inv_f, mx, my, box, center, scale, depth, index, obj, 
     c = ou0 * ou0 + ou1 * ou1 + ou2 * ou2 - 1.0
     if c <= 0.0:
         return
+    # Every primitive projects to a convex region, so a row's hits are one run and the rows
+    # with hits are contiguous: stop a row at the end of its run and the loop after the last.
+    started = False
     for py in range(box[1], box[3]):
+        row_hit = False
         for px in range(box[0], box[2]):
             dx, dy, dz = _ray(r, inv_f, mx, my, px, py)
             d0 = dx * scale[0, 0] + dy * scale[1, 0] + dz * scale[2, 0]
@@ -194,17 +198,23 @@ def _cast_ellipsoid(r, o, inv_f, mx, my, box, center, scale, depth, index, obj, 
             a = d0 * d0 + d1 * d1 + d2 * d2
             b = ou0 * d0 + ou1 * d1 + ou2 * d2
             disc = b * b - a * c
-            if disc > 0.0 and b < 0.0:
-                t = (-b - np.sqrt(disc)) / a
-                if t > NEAR_PLANE_M:
-                    # Gradient of |p_unit|^2: scale @ p_unit, as a world-space normal.
-                    p0, p1, p2 = ou0 + t * d0, ou1 + t * d1, ou2 + t * d2
-                    nx = scale[0, 0] * p0 + scale[0, 1] * p1 + scale[0, 2] * p2
-                    ny = scale[1, 0] * p0 + scale[1, 1] * p1 + scale[1, 2] * p2
-                    nz = scale[2, 0] * p0 + scale[2, 1] * p1 + scale[2, 2] * p2
-                    inv = 1.0 / np.sqrt(nx * nx + ny * ny + nz * nz)
-                    _keep(t, px, py, mx, my, depth, index, obj, stamp, stamp_val, amodal,
-                          normal, nx * inv, ny * inv, nz * inv)
+            t = (-b - np.sqrt(disc)) / a if disc > 0.0 and b < 0.0 else -1.0
+            if t > NEAR_PLANE_M:
+                row_hit = True
+                # Gradient of |p_unit|^2: scale @ p_unit, as a world-space normal.
+                p0, p1, p2 = ou0 + t * d0, ou1 + t * d1, ou2 + t * d2
+                nx = scale[0, 0] * p0 + scale[0, 1] * p1 + scale[0, 2] * p2
+                ny = scale[1, 0] * p0 + scale[1, 1] * p1 + scale[1, 2] * p2
+                nz = scale[2, 0] * p0 + scale[2, 1] * p1 + scale[2, 2] * p2
+                inv = 1.0 / np.sqrt(nx * nx + ny * ny + nz * nz)
+                _keep(t, px, py, mx, my, depth, index, obj, stamp, stamp_val, amodal,
+                      normal, nx * inv, ny * inv, nz * inv)
+            elif row_hit:
+                break
+        if row_hit:
+            started = True
+        elif started:
+            break
 
 
 @njit(cache=True, fastmath=True)
@@ -212,7 +222,9 @@ def _cast_cylinder(r, o, inv_f, mx, my, box, cx, cy, radius, z0, z1, depth, inde
                    normal):
     ox, oy = o[0] - cx, o[1] - cy
     c = ox * ox + oy * oy - radius * radius
+    started = False
     for py in range(box[1], box[3]):
+        row_hit = False
         for px in range(box[0], box[2]):
             dx, dy, dz = _ray(r, inv_f, mx, my, px, py)
             t = np.inf
@@ -233,11 +245,18 @@ def _cast_cylinder(r, o, inv_f, mx, my, box, cx, cy, radius, z0, z1, depth, inde
                     t = tc
                     top = True
             if t < np.inf:
+                row_hit = True
                 if top:
                     _keep_plain(t, px, py, mx, my, depth, index, obj, normal, 0.0, 0.0, 1.0)
                 else:
                     _keep_plain(t, px, py, mx, my, depth, index, obj, normal,
                                 (ox + t * dx) / radius, (oy + t * dy) / radius, 0.0)
+            elif row_hit:
+                break
+        if row_hit:
+            started = True
+        elif started:
+            break
 
 
 @njit(cache=True, fastmath=True)
@@ -254,7 +273,9 @@ def _slab(o, d, lo, hi):
 
 @njit(cache=True, fastmath=True)
 def _cast_box(r, o, inv_f, mx, my, box, lo, hi, depth, index, obj, normal):
+    started = False
     for py in range(box[1], box[3]):
+        row_hit = False
         for px in range(box[0], box[2]):
             dx, dy, dz = _ray(r, inv_f, mx, my, px, py)
             ex, lx = _slab(o[0], dx, lo[0], hi[0])
@@ -263,6 +284,7 @@ def _cast_box(r, o, inv_f, mx, my, box, lo, hi, depth, index, obj, normal):
             t_enter = max(ex, ey, ez)
             t_exit = min(lx, ly, lz)
             if t_enter <= t_exit and t_enter > NEAR_PLANE_M:
+                row_hit = True
                 if t_enter == ex:
                     _keep_plain(t_enter, px, py, mx, my, depth, index, obj, normal,
                                 -1.0 if dx > 0 else 1.0, 0.0, 0.0)
@@ -272,6 +294,12 @@ def _cast_box(r, o, inv_f, mx, my, box, lo, hi, depth, index, obj, normal):
                 else:
                     _keep_plain(t_enter, px, py, mx, my, depth, index, obj, normal,
                                 0.0, 0.0, -1.0 if dz > 0 else 1.0)
+            elif row_hit:
+                break
+        if row_hit:
+            started = True
+        elif started:
+            break
 
 
 @njit(cache=True, fastmath=True)
@@ -320,6 +348,18 @@ class Ellipsoid:
 
     def _scale(self) -> np.ndarray:
         return np.ascontiguousarray(self.axes / self.radii, dtype=np.float64)
+
+    def screen_rect(self, pose: Pose, grid: RayGrid, clip_to_image: bool):
+        """The exact bounding rectangle of the projected ellipse (tangent planes)."""
+        lim = _limits(grid, clip_to_image)
+        k = grid.intrinsics
+        out = _ellipsoid_rect(np.asarray(self.center, np.float64),
+                              np.ascontiguousarray(self.axes * self.radii, np.float64),
+                              pose.rotation, pose.position, k.fx, k.fy, k.cx + grid.margin_x,
+                              k.cy + grid.margin_y, *lim)
+        if out[0] == 0:  # straddles the camera plane: fall back to the corners
+            return screen_bounds(self.corners(), pose, grid, clip_to_image)
+        return None if out[0] < 0 else (out[1], out[2], out[3], out[4])
 
     def cast(self, tgt: CastTarget, box, obj: int, stamp_val: int = -1) -> None:
         _cast_ellipsoid(tgt.rotation, tgt.origin, tgt.inv_f, tgt.margin[0], tgt.margin[1],
@@ -413,6 +453,14 @@ class AxisRect:
 
 
 
+def _limits(grid: RayGrid, clip_to_image: bool) -> tuple[int, int, int, int]:
+    k = grid.intrinsics
+    if clip_to_image:
+        return grid.margin_x, grid.margin_y, grid.margin_x + k.width, grid.margin_y + k.height
+    hp, wp = grid.padded_shape
+    return 0, 0, wp, hp
+
+
 def screen_bounds(
     corners_world: np.ndarray, pose: Pose, grid: RayGrid, clip_to_image: bool
 ) -> tuple[int, int, int, int] | None:
@@ -422,11 +470,7 @@ def screen_bounds(
     object straddles the camera plane, where a projection would be meaningless.
     """
     k = grid.intrinsics
-    hp, wp = grid.padded_shape
-    if clip_to_image:
-        lim = (grid.margin_x, grid.margin_y, grid.margin_x + k.width, grid.margin_y + k.height)
-    else:
-        lim = (0, 0, wp, hp)
+    lim = _limits(grid, clip_to_image)
     out = _project_bounds(np.ascontiguousarray(corners_world, np.float64), pose.rotation,
                           pose.position, k.fx, k.fy, k.cx + grid.margin_x, k.cy + grid.margin_y,
                           lim[0], lim[1], lim[2], lim[3])
@@ -457,6 +501,57 @@ def _project_bounds(corners, rot, pos, fx, fy, cx, cy, lx0, ly0, lx1, ly1):
     y0 = max(ly0, int(np.floor(v_min)) - 1)
     x1 = min(lx1, int(np.ceil(u_max)) + 1)
     y1 = min(ly1, int(np.ceil(v_max)) + 1)
+    if x0 >= x1 or y0 >= y1:
+        return (-1, 0, 0, 0, 0)
+    return (1, x0, y0, x1, y1)
+
+
+@njit(cache=True)
+def _tangent_span(f, c_a, c_z, m_aa, m_az, m_zz):
+    """Image-coordinate interval (offsets from the principal point) between the two planes
+    through the camera centre tangent to the ellipsoid, along one image axis.
+
+    A plane f * p_a + w * p_z = 0 holds the image line at offset -w; it touches the ellipsoid
+    (centre c, shape M = B B^T in camera coordinates) when (n . c)^2 = n^T M n, a quadratic in w.
+    """
+    qa = c_z * c_z - m_zz
+    qb = 2.0 * f * (c_a * c_z - m_az)
+    qc = f * f * (c_a * c_a - m_aa)
+    disc = qb * qb - 4.0 * qa * qc
+    if disc < 0.0:
+        disc = 0.0
+    root = np.sqrt(disc)
+    w1 = (-qb - root) / (2.0 * qa)
+    w2 = (-qb + root) / (2.0 * qa)
+    return min(-w1, -w2), max(-w1, -w2)
+
+
+@njit(cache=True)
+def _ellipsoid_rect(center, shape, rot, pos, fx, fy, cx, cy, lx0, ly0, lx1, ly1):
+    # Centre and shape matrix B (columns = scaled axes) in camera coordinates.
+    c = np.empty(3)
+    b = np.empty((3, 3))
+    for i in range(3):
+        c[i] = (rot[0, i] * (center[0] - pos[0]) + rot[1, i] * (center[1] - pos[1])
+                + rot[2, i] * (center[2] - pos[2]))
+        for j in range(3):
+            b[i, j] = rot[0, i] * shape[0, j] + rot[1, i] * shape[1, j] + rot[2, i] * shape[2, j]
+    m = np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            for k in range(3):
+                m[i, j] += b[i, k] * b[j, k]
+    extent_z = np.sqrt(m[2, 2])
+    if c[2] + extent_z <= NEAR_PLANE_M:
+        return (-1, 0, 0, 0, 0)  # behind the camera
+    if c[2] - extent_z <= NEAR_PLANE_M:
+        return (0, 0, 0, 0, 0)  # straddles the camera plane
+    u0, u1 = _tangent_span(fx, c[0], c[2], m[0, 0], m[0, 2], m[2, 2])
+    v0, v1 = _tangent_span(fy, c[1], c[2], m[1, 1], m[1, 2], m[2, 2])
+    x0 = max(lx0, int(np.floor(u0 + cx)) - 1)
+    y0 = max(ly0, int(np.floor(v0 + cy)) - 1)
+    x1 = min(lx1, int(np.ceil(u1 + cx)) + 1)
+    y1 = min(ly1, int(np.ceil(v1 + cy)) + 1)
     if x0 >= x1 or y0 >= y1:
         return (-1, 0, 0, 0, 0)
     return (1, x0, y0, x1, y1)

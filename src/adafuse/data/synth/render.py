@@ -74,7 +74,11 @@ def render(objects: list[SceneObject], pose: Pose, grid: RayGrid) -> GeometryBuf
             _store_amodal(tgt, current_person, amodal, amodal_boxes, grid)
             current_person = obj.person
             tgt.amodal[:] = (0, 0, 1 << 30, 1 << 30, -1, -1)
-        bounds = screen_bounds(obj.shape.corners(), pose, grid, clip_to_image=not is_person)
+        rect = getattr(obj.shape, "screen_rect", None)
+        if rect is not None:
+            bounds = rect(pose, grid, clip_to_image=not is_person)
+        else:
+            bounds = screen_bounds(obj.shape.corners(), pose, grid, clip_to_image=not is_person)
         if bounds is None:
             continue
         obj.shape.cast(tgt, bounds, i, obj.person if is_person else -1)

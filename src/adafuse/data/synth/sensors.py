@@ -20,6 +20,11 @@ from adafuse.data.synth.render import ZONE_INDOOR, ZONE_OUTDOOR, ZONE_SKY, Geome
 # ---------------------------------------------------------------------------------------------
 
 
+DOOR_AREA = 2.6 * 2.4  # m^2, the corridor's exit (world.DOOR_HALF_WIDTH, DOOR_HEIGHT)
+DOOR_CENTRE_HEIGHT = 1.2
+STREET_ALBEDO = 0.25  # mean albedo of what is seen through the door
+
+
 @dataclass
 class Lighting:
     """Illumination of one frame.
@@ -108,9 +113,15 @@ def illuminate(geo: GeometryBuffers, light: Lighting, boxes: list[AxisBox],
     # Ceiling lamps every lamp_spacing metres light floors more than walls.
     lamps = 0.55 + 0.45 * np.cos(np.float32(np.pi / light.lamp_spacing) * y) ** 2
     e_in = light.indoor_lux * lamps * (0.6 + 0.4 * nz)
-    if np.isfinite(light.door_y):  # daylight spilling a few metres in through the open door
-        spill = np.exp(-np.clip(light.door_y - y, 0, None) / 1.5)
-        e_in += 0.05 * (light.sky_lux + 0.3 * light.sun_lux) * spill
+    if np.isfinite(light.door_y):
+        # Daylight through the open door, an area light of the street's mean luminance:
+        # E = L * A * cos(surface) * cos(door) / d^2, capped where d ~ the door's size.
+        to_door = np.array([0.0, light.door_y, DOOR_CENTRE_HEIGHT], np.float32) - geo.world
+        d2 = np.maximum(np.einsum("hwc,hwc->hw", to_door, to_door), DOOR_AREA)
+        cos_surface = np.clip(np.einsum("hwc,hwc->hw", geo.normal, to_door), 0, None)
+        cos_door = np.clip(to_door[..., 1], 0, None)
+        street = STREET_ALBEDO * (light.sky_lux + 0.5 * light.sun_lux) / np.pi
+        e_in += street * DOOR_AREA * cos_surface * cos_door / (d2 * d2)
     e_out = light.sky_lux * (0.55 + 0.45 * nz)
     sun_fraction = np.zeros(zone.shape, np.float32)
     if light.sun_lux > 0 and outdoor.any():
@@ -133,7 +144,7 @@ def illuminate(geo: GeometryBuffers, light: Lighting, boxes: list[AxisBox],
     if sky.any():
         # Brighter towards the horizon; sky luminance ~ sky illuminance / pi times a gain.
         elev = np.clip(-geo.rays_world[..., 2][sky] / geo.ray_length[sky], 0, 1)
-        lum = light.sky_lux / np.pi * (1.6 - 0.8 * elev)
+        lum = light.sky_lux / np.pi * (1.0 - 0.4 * elev)
         radiance[sky] = lum[:, None] * light.outdoor_tint * np.array([0.75, 0.9, 1.2], np.float32)
     ambient_ir = sun_fraction + np.where(outdoor, np.float32(0.1 * light.sky_lux / 60000.0), 0)
     return Illumination(radiance.astype(np.float32), sun_fraction, ambient_ir.astype(np.float32))
@@ -182,10 +193,14 @@ class Capture:
 
 
 def metered_level(radiance: np.ndarray) -> float:
-    """Centre-weighted mean radiance, as camera metering does (ignores the top fifth: the sky)."""
+    """The log-average (geometric mean) radiance below the top fifth of the frame (the sky).
+
+    A log average exposes for the scene rather than for a small very bright patch: from a dark
+    corridor the sunlit door blows out instead of turning the corridor black.
+    """
     h = radiance.shape[0]
-    g = radiance[h // 5 :, :, 1]
-    return float(max(g.mean(), 1e-4))
+    g = radiance[h // 5 :: 2, ::2, 1]
+    return float(np.exp(np.log(np.maximum(g, 1e-4)).mean()))
 
 
 def motion_blur(image: np.ndarray, blur_xy: tuple[float, float]) -> np.ndarray:

@@ -40,19 +40,20 @@ def _seg(fraction: float, motion: str, where: str) -> Segment:
 
 # Four sequences like the real InOutDoor data: two at midday, two at dusk, split by sequence.
 # The test sequence starts in a bright corridor, goes dark, leaves into a dusk street with far
-# people, and ends with strong shaking (motion blur).
+# people, and ends with strong shaking (motion blur). At midday the dark corridor comes first:
+# near the sunlit door the auto-exposure meters the street, and the corridor goes black.
 SEQUENCES = (
     SequenceSpec("seq0", "train", "midday", (
-        _seg(0.22, "drive", "bright"), _seg(0.08, "turn", "bright"), _seg(0.15, "drive", "dark"),
-        _seg(0.07, "shake", "dark"), _seg(0.28, "drive", "out"), _seg(0.1, "shake", "out"),
+        _seg(0.15, "drive", "dark"), _seg(0.08, "shake", "dark"), _seg(0.25, "drive", "bright"),
+        _seg(0.07, "turn", "bright"), _seg(0.25, "drive", "out"), _seg(0.1, "shake", "out"),
         _seg(0.1, "stop", "out"))),
     SequenceSpec("seq1", "train", "dusk", (
-        _seg(0.2, "drive", "dark"), _seg(0.08, "shake", "dark"), _seg(0.2, "drive", "bright"),
-        _seg(0.06, "stop", "bright"), _seg(0.26, "drive", "out"), _seg(0.1, "turn", "out"),
-        _seg(0.1, "shake", "out"))),
+        _seg(0.15, "drive", "bright"), _seg(0.12, "drive", "dark"), _seg(0.08, "shake", "dark"),
+        _seg(0.1, "drive", "dark"), _seg(0.25, "drive", "out"), _seg(0.1, "turn", "out"),
+        _seg(0.2, "shake", "out"))),
     SequenceSpec("seq2", "val", "midday", (
-        _seg(0.22, "drive", "bright"), _seg(0.2, "drive", "dark"), _seg(0.08, "shake", "dark"),
-        _seg(0.3, "drive", "out"), _seg(0.1, "turn", "out"), _seg(0.1, "shake", "out"))),
+        _seg(0.12, "drive", "dark"), _seg(0.1, "shake", "dark"), _seg(0.28, "drive", "bright"),
+        _seg(0.25, "drive", "out"), _seg(0.1, "turn", "out"), _seg(0.15, "shake", "out"))),
     SequenceSpec("seq3", "test", "dusk", (
         _seg(0.18, "drive", "bright"), _seg(0.06, "turn", "bright"), _seg(0.14, "drive", "dark"),
         _seg(0.08, "stop", "dark"), _seg(0.1, "drive", "dark"), _seg(0.24, "drive", "out"),
