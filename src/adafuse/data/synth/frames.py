@@ -99,7 +99,7 @@ def generate_frames(spec: SequenceSpec, n_frames: int, frame_step: int,
         pose = Pose(camera_rotation(state.yaw, state.pitch, state.roll),
                     np.array([state.x, state.y, CAMERA_HEIGHT_M]))
         objects, present = world.objects_at(time, np.array([state.x, state.y]), state.yaw)
-        geo = render(objects, pose, grid)
+        geo = render(objects, pose, grid, outdoor_portal=world.portal(pose, grid))
         seg = state.segment
         indoor_lux = seg.indoor_lux * (dark_jitter if seg.indoor_lux < 50 else 1.0)
         light = Lighting(indoor_lux=indoor_lux, door_y=world.door_y,

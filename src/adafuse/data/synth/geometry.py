@@ -466,8 +466,8 @@ def screen_bounds(
 ) -> tuple[int, int, int, int] | None:
     """Pixel rectangle (x0, y0, x1, y1) of the padded grid covering projected corners.
 
-    Returns None when everything is behind the camera; the whole grid (or image) when the
-    object straddles the camera plane, where a projection would be meaningless.
+    Returns None when everything is behind the camera. An object straddling the camera plane
+    is clipped at the near plane first, so a building beside the camera covers only its side.
     """
     k = grid.intrinsics
     lim = _limits(grid, clip_to_image)
@@ -479,24 +479,39 @@ def screen_bounds(
 
 @njit(cache=True)
 def _project_bounds(corners, rot, pos, fx, fy, cx, cy, lx0, ly0, lx1, ly1):
-    u_min, v_min, u_max, v_max = np.inf, np.inf, -np.inf, -np.inf
-    behind = 0
-    for i in range(corners.shape[0]):
+    n = corners.shape[0]
+    cam = np.empty((n, 3))
+    for i in range(n):
         px, py, pz = corners[i, 0] - pos[0], corners[i, 1] - pos[1], corners[i, 2] - pos[2]
         # world -> camera is the transpose of the camera-to-world rotation
-        x = rot[0, 0] * px + rot[1, 0] * py + rot[2, 0] * pz
-        y = rot[0, 1] * px + rot[1, 1] * py + rot[2, 1] * pz
-        z = rot[0, 2] * px + rot[1, 2] * py + rot[2, 2] * pz
-        if z <= NEAR_PLANE_M:
+        for k in range(3):
+            cam[i, k] = rot[0, k] * px + rot[1, k] * py + rot[2, k] * pz
+    u_min, v_min, u_max, v_max = np.inf, np.inf, -np.inf, -np.inf
+    near = NEAR_PLANE_M + 1e-3
+    behind = 0
+    for i in range(n):
+        if cam[i, 2] <= near:
             behind += 1
             continue
-        u, v = x / z * fx + cx, y / z * fy + cy
+        u, v = cam[i, 0] / cam[i, 2] * fx + cx, cam[i, 1] / cam[i, 2] * fy + cy
         u_min, u_max = min(u_min, u), max(u_max, u)
         v_min, v_max = min(v_min, v), max(v_max, v)
-    if behind == corners.shape[0]:
+    if behind == n:
         return (-1, 0, 0, 0, 0)
     if behind > 0:
-        return (1, lx0, ly0, lx1, ly1)
+        # Clip the convex hull of the corners at the near plane: its new vertices lie on
+        # segments between a corner in front and one behind (all pairs cover the hull's edges).
+        for i in range(n):
+            for j in range(n):
+                if cam[i, 2] > near and cam[j, 2] <= near:
+                    s = (cam[i, 2] - near) / (cam[i, 2] - cam[j, 2])
+                    x = cam[i, 0] + s * (cam[j, 0] - cam[i, 0])
+                    y = cam[i, 1] + s * (cam[j, 1] - cam[i, 1])
+                    u, v = x / near * fx + cx, y / near * fy + cy
+                    u_min, u_max = min(u_min, u), max(u_max, u)
+                    v_min, v_max = min(v_min, v), max(v_max, v)
+        u_min, u_max = max(u_min, -1e7), min(u_max, 1e7)
+        v_min, v_max = max(v_min, -1e7), min(v_max, 1e7)
     x0 = max(lx0, int(np.floor(u_min)) - 1)
     y0 = max(ly0, int(np.floor(v_min)) - 1)
     x1 = min(lx1, int(np.ceil(u_max)) + 1)

@@ -49,8 +49,15 @@ class GeometryBuffers:
     amodal_boxes: dict[int, tuple[int, int, int, int]]
 
 
-def render(objects: list[SceneObject], pose: Pose, grid: RayGrid) -> GeometryBuffers:
-    """Ray-cast ``objects`` from ``pose``; shade only the pixels that stay visible."""
+def render(objects: list[SceneObject], pose: Pose, grid: RayGrid,
+           outdoor_portal: tuple[int, int, int, int] | None | bool = True) -> GeometryBuffers:
+    """Ray-cast ``objects`` from ``pose``; shade only the pixels that stay visible.
+
+    ``outdoor_portal``: True when outdoor objects may be anywhere in view; from inside the
+    corridor, the padded-grid rectangle of the door (the street can only be seen through it)
+    or None when the door is out of view. Outdoor scenery is cast inside that rectangle only;
+    people are always cast whole, since their amodal extent must not be clipped.
+    """
     k = grid.intrinsics
     h, w = k.height, k.width
     win_y, win_x = grid.image_window()
@@ -79,6 +86,9 @@ def render(objects: list[SceneObject], pose: Pose, grid: RayGrid) -> GeometryBuf
             bounds = rect(pose, grid, clip_to_image=not is_person)
         else:
             bounds = screen_bounds(obj.shape.corners(), pose, grid, clip_to_image=not is_person)
+        if bounds is not None and outdoor_portal is not True and not is_person \
+                and obj.material.zone == ZONE_OUTDOOR:
+            bounds = _intersect(bounds, outdoor_portal)
         if bounds is None:
             continue
         obj.shape.cast(tgt, bounds, i, obj.person if is_person else -1)
@@ -137,3 +147,10 @@ def _store_amodal(tgt: CastTarget, pid: int | None, amodal: dict, boxes: dict,
     total, inside, x0, y0, x1, y1 = (int(v) for v in tgt.amodal)
     amodal[pid] = (total, inside)
     boxes[pid] = (x0 - grid.margin_x, y0 - grid.margin_y, x1 - grid.margin_x, y1 - grid.margin_y)
+
+
+def _intersect(a: tuple[int, int, int, int], b: tuple[int, int, int, int] | None):
+    if b is None:
+        return None
+    x0, y0, x1, y1 = max(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), min(a[3], b[3])
+    return (x0, y0, x1, y1) if x0 < x1 and y0 < y1 else None

@@ -104,50 +104,79 @@ def _shadow_kernel(points, d, lo, hi, centers, radii):
 
 def illuminate(geo: GeometryBuffers, light: Lighting, boxes: list[AxisBox],
                casters: list[tuple[np.ndarray, float]]) -> Illumination:
-    """Radiance of every pixel: Lambertian surfaces under lamps, sky and sun; a sky dome."""
-    nz = geo.normal[..., 2]
-    y = geo.world[..., 1]
-    zone = geo.zone
-    indoor = zone == ZONE_INDOOR
-    outdoor = zone == ZONE_OUTDOOR
-    # Ceiling lamps every lamp_spacing metres light floors more than walls.
-    lamps = 0.55 + 0.45 * np.cos(np.float32(np.pi / light.lamp_spacing) * y) ** 2
-    e_in = light.indoor_lux * lamps * (0.6 + 0.4 * nz)
-    if np.isfinite(light.door_y):
-        # Daylight through the open door, an area light of the street's mean luminance:
-        # E = L * A * cos(surface) * cos(door) / d^2, capped where d ~ the door's size.
-        to_door = np.array([0.0, light.door_y, DOOR_CENTRE_HEIGHT], np.float32) - geo.world
-        d2 = np.maximum(np.einsum("hwc,hwc->hw", to_door, to_door), DOOR_AREA)
-        cos_surface = np.clip(np.einsum("hwc,hwc->hw", geo.normal, to_door), 0, None)
-        cos_door = np.clip(to_door[..., 1], 0, None)
-        street = STREET_ALBEDO * (light.sky_lux + 0.5 * light.sun_lux) / np.pi
-        e_in += street * DOOR_AREA * cos_surface * cos_door / (d2 * d2)
-    e_out = light.sky_lux * (0.55 + 0.45 * nz)
-    sun_fraction = np.zeros(zone.shape, np.float32)
-    if light.sun_lux > 0 and outdoor.any():
-        cos_sun = np.clip(geo.normal @ light.sun_direction.astype(np.float32), 0.0, 1.0)
-        lit = outdoor & (cos_sun > 0)
+    """Radiance of every pixel: Lambertian surfaces under lamps, sky and sun; a sky dome.
+
+    Indoors: lamps every ``lamp_spacing`` metres, floors lit more than walls, plus daylight
+    through the open door as an area light of the street's mean luminance,
+    E = L * A * cos(surface) * cos(door) / d^2 (d at least the door's size). Outdoors: sky
+    light by the normal's elevation and direct sun where the shadow rays reach it.
+    """
+    h, w = geo.zone.shape
+    shade_half = np.zeros(((h + 1) // 2, (w + 1) // 2), np.float32)
+    sun = light.sun_lux > 0 and bool((geo.zone == ZONE_OUTDOOR).any())
+    if sun:
         # Shadow rays at half resolution: shadows are large and the optics blur them anyway.
-        lit_half = lit[::2, ::2]
+        lit_half = (geo.zone[::2, ::2] == ZONE_OUTDOOR) & (
+            geo.normal[::2, ::2] @ light.sun_direction.astype(np.float32) > 0)
         ys, xs = np.nonzero(lit_half)
         pts = geo.world[::2, ::2][ys, xs].astype(np.float64)
-        shade_half = np.zeros(lit_half.shape, np.float32)
         shade_half[ys, xs] = ~_shadowed(pts, light.sun_direction, boxes, casters)
-        shade = cv2.resize(shade_half, (zone.shape[1], zone.shape[0]),
-                           interpolation=cv2.INTER_NEAREST)
-        sun_fraction = np.where(lit, cos_sun * shade, 0.0).astype(np.float32)
-        e_out = e_out + light.sun_lux * sun_fraction
-    e = np.where(indoor, e_in, e_out).astype(np.float32)
-    tint = np.where(indoor[..., None], light.indoor_tint, light.outdoor_tint).astype(np.float32)
-    radiance = geo.albedo * (e * np.float32(1 / np.pi))[..., None] * tint
-    sky = zone == ZONE_SKY
-    if sky.any():
-        # Brighter towards the horizon; sky luminance ~ sky illuminance / pi times a gain.
-        elev = np.clip(-geo.rays_world[..., 2][sky] / geo.ray_length[sky], 0, 1)
-        lum = light.sky_lux / np.pi * (1.0 - 0.4 * elev)
-        radiance[sky] = lum[:, None] * light.outdoor_tint * np.array([0.75, 0.9, 1.2], np.float32)
-    ambient_ir = sun_fraction + np.where(outdoor, np.float32(0.1 * light.sky_lux / 60000.0), 0)
-    return Illumination(radiance.astype(np.float32), sun_fraction, ambient_ir.astype(np.float32))
+    street = STREET_ALBEDO * (light.sky_lux + 0.5 * light.sun_lux) / np.pi
+    radiance = np.empty((h, w, 3), np.float32)
+    sun_fraction = np.empty((h, w), np.float32)
+    ambient_ir = np.empty((h, w), np.float32)
+    _light_kernel(geo.zone, geo.normal, geo.world, geo.albedo, geo.rays_world, geo.ray_length,
+                  shade_half, float(light.indoor_lux), float(light.sky_lux),
+                  float(light.sun_lux) if sun else 0.0,
+                  np.asarray(light.sun_direction, np.float64), float(light.lamp_spacing),
+                  float(light.door_y) if np.isfinite(light.door_y) else np.inf, float(street),
+                  light.indoor_tint.astype(np.float32), light.outdoor_tint.astype(np.float32),
+                  radiance, sun_fraction, ambient_ir)
+    return Illumination(radiance, sun_fraction, ambient_ir)
+
+
+@njit(cache=True)
+def _light_kernel(zone, normal, world, albedo, rays, ray_length, shade_half, indoor_lux,
+                  sky_lux, sun_lux, sun_dir, lamp_spacing, door_y, street, indoor_tint,
+                  outdoor_tint, radiance, sun_fraction, ambient_ir):
+    inv_pi = 1.0 / np.pi
+    sky_ir = 0.1 * sky_lux / 60000.0
+    sky_colour = (0.75, 0.9, 1.2)
+    for i in range(zone.shape[0]):
+        for j in range(zone.shape[1]):
+            z = zone[i, j]
+            nx, ny, nz = normal[i, j, 0], normal[i, j, 1], normal[i, j, 2]
+            sun_fraction[i, j] = 0.0
+            ambient_ir[i, j] = 0.0
+            if z == ZONE_SKY:
+                elev = min(max(-rays[i, j, 2] / ray_length[i, j], 0.0), 1.0)
+                lum = sky_lux * inv_pi * (1.0 - 0.4 * elev)
+                for c in range(3):
+                    radiance[i, j, c] = lum * outdoor_tint[c] * sky_colour[c]
+                continue
+            if z == ZONE_INDOOR:
+                cl = np.cos(np.pi * world[i, j, 1] / lamp_spacing)
+                e = indoor_lux * (0.55 + 0.45 * cl * cl) * (0.6 + 0.4 * nz)
+                if door_y < np.inf:
+                    tx = -world[i, j, 0]
+                    ty = door_y - world[i, j, 1]
+                    tz = DOOR_CENTRE_HEIGHT - world[i, j, 2]
+                    d2 = max(tx * tx + ty * ty + tz * tz, DOOR_AREA)
+                    cos_s = max(nx * tx + ny * ty + nz * tz, 0.0)
+                    e += street * DOOR_AREA * cos_s * max(ty, 0.0) / (d2 * d2)
+                tint = indoor_tint
+            else:
+                e = sky_lux * (0.55 + 0.45 * nz)
+                if sun_lux > 0.0:
+                    cos_sun = nx * sun_dir[0] + ny * sun_dir[1] + nz * sun_dir[2]
+                    if cos_sun > 0.0:
+                        f = min(cos_sun, 1.0) * shade_half[i // 2, j // 2]
+                        sun_fraction[i, j] = f
+                        e += sun_lux * f
+                ambient_ir[i, j] = sun_fraction[i, j] + sky_ir
+                tint = outdoor_tint
+            for c in range(3):
+                radiance[i, j, c] = albedo[i, j, c] * e * inv_pi * tint[c]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -238,18 +267,30 @@ def capture_rgb(radiance: np.ndarray, cam: RGBCameraModel, state: ExposureState,
 
     blur = (focal_px * angular_velocity[0] * exposure, focal_px * angular_velocity[1] * exposure)
     blurred = motion_blur(radiance, blur)
-    electrons = blurred * np.float32(cam.sensitivity * exposure)
-    noise = rng.standard_normal(electrons.shape, np.float32)
-    # The full well caps the collected charge, so saturated pixels come out flat (255).
-    noisy = np.minimum(electrons + noise * np.sqrt(electrons + np.float32(cam.read_noise**2)),
-                       np.float32(cam.full_well))
+    noise = rng.standard_normal(blurred.shape, np.float32)
     # Grey-world white balance that removes most, not all, of the illuminant's colour cast.
-    means = np.minimum(electrons[::4, ::4], cam.full_well).reshape(-1, 3).mean(axis=0) + 1e-6
-    wb = (means[1] / means) ** cam.awb_strength
-    linear = np.clip(noisy * (wb * gain / cam.full_well).astype(np.float32), 0.0, 1.0)
-    lut = _gamma_lut(cam.gamma)
-    encoded = lut[(linear * (len(lut) - 1) + 0.5).astype(np.int32)]
+    sample = np.minimum(blurred[::4, ::4] * (cam.sensitivity * exposure), cam.full_well)
+    means = sample.reshape(-1, 3).mean(axis=0) + 1e-6
+    wb = ((means[1] / means) ** cam.awb_strength).astype(np.float64)
+    encoded = np.empty(blurred.shape, np.uint8)
+    _expose_kernel(blurred, noise, float(cam.sensitivity * exposure), float(cam.read_noise**2),
+                   float(cam.full_well), wb * gain / cam.full_well, _gamma_lut(cam.gamma),
+                   encoded)
     return Capture(encoded, exposure, gain, float(np.hypot(*blur)))
+
+
+@njit(cache=True)
+def _expose_kernel(radiance, noise, electrons_per_nit, read_var, full_well, scale, lut, out):
+    """Charge with shot and read noise, capped by the full well (saturated pixels are flat),
+    then white balance and gain (``scale`` per channel) and the output gamma table."""
+    top = lut.shape[0] - 1
+    for i in range(radiance.shape[0]):
+        for j in range(radiance.shape[1]):
+            for c in range(3):
+                e = radiance[i, j, c] * electrons_per_nit
+                q = min(e + noise[i, j, c] * np.sqrt(e + read_var), full_well)
+                v = min(max(q * scale[c], 0.0), 1.0)
+                out[i, j, c] = lut[int(v * top + 0.5)]
 
 
 _LUTS: dict[float, np.ndarray] = {}
@@ -312,45 +353,64 @@ def measure_depth(geo: GeometryBuffers, ambient_ir: np.ndarray, model: DepthSens
                   rng: np.random.Generator) -> np.ndarray:
     """(H, W) uint16 depth in millimetres, 0 where the sensor gives no reading."""
     z = geo.depth
-    valid = np.isfinite(z) & (z >= model.min_range) & (z <= model.max_range)
-    zc = np.where(valid, z, 1.0).astype(np.float32)
-    n, d = geo.normal, geo.rays_world
-    cos_inc = np.abs(n[..., 0] * d[..., 0] + n[..., 1] * d[..., 1] + n[..., 2] * d[..., 2])
-    cos_inc /= geo.ray_length
-    # Structured light still decodes at oblique incidence, so the signal falls with sqrt(cos).
-    signal = geo.ir * np.sqrt(np.maximum(cos_inc, 1e-3)) / (zc * zc)
-    threshold = model.signal_threshold * (1.0 + model.sun_interference * ambient_ir)
-    margin = np.log(threshold / np.maximum(signal, 1e-9)) / model.softness
-    span = model.max_range - model.reliable_range
-    p_range = np.clip((zc - model.reliable_range) / span, 1e-4, 1 - 1e-4) ** 1.5
-    margin = np.maximum(margin, np.log(p_range / (1.0 - p_range)))  # logit: same scale
-    # A pixel drops out with probability sigmoid(margin). Dropouts come in blobs (speckle, sun
-    # patches): compare with correlated noise, scaled by 1.70 so its normal distribution
-    # approximates the logistic one (P(1.70 * N(0, 1) < m) ~ sigmoid(m)).
-    field = 0.8 * _smooth_noise(z.shape, 8, rng) + 0.6 * rng.standard_normal(z.shape, np.float32)
-    valid &= 1.70 * field >= margin
-
-    sigma = model.noise_a + model.noise_b * (zc - 0.4) ** 2
-    noisy = zc + rng.standard_normal(z.shape, np.float32) * sigma
-    fb = model.focal_ir * model.baseline
-    disparity = np.round(fb / np.maximum(noisy, 0.1) * model.subpixel) / model.subpixel
-    quantised = fb / np.maximum(disparity, 1e-3)
+    shape = z.shape
+    # Random fields first, in a fixed order, so the same generator state gives the same image.
+    # Dropouts come in blobs (speckle, sun patches): correlated plus white noise.
+    field = 0.8 * _smooth_noise(shape, 8, rng) + 0.6 * rng.standard_normal(shape, np.float32)
+    axial = rng.standard_normal(shape, np.float32)
+    pick = rng.random(shape, np.float32)
+    mix = rng.random(shape, np.float32)
 
     # Depth edges: local depth range within 3x3 larger than a distance-dependent step.
     z_for_edges = np.where(np.isfinite(z), z, 50.0).astype(np.float32)
     kernel = np.ones((3, 3), np.uint8)
     z_max = cv2.dilate(z_for_edges, kernel)
     z_min = cv2.erode(z_for_edges, kernel)
-    edges = (z_max - z_min) > (0.05 + 0.04 * z_for_edges)
+    edges = ((z_max - z_min) > (0.05 + 0.04 * z_for_edges)).astype(np.uint8)
     smear = int(round(focal_px * float(np.hypot(*angular_velocity)) * model.exposure_s))
     if smear >= 1:
-        edges = cv2.dilate(edges.astype(np.uint8), np.ones((2 * smear + 1,) * 2, np.uint8)) > 0
-    r = rng.random(z.shape, np.float32)
-    drop = edges & (r < model.edge_drop)
-    fly = edges & (r >= model.edge_drop) & (r < model.edge_drop + model.edge_fly)
-    mix = rng.random(z.shape, np.float32)
-    flying = z_min + mix * (np.minimum(z_max, model.max_range) - z_min)
-    out = np.where(fly, flying, quantised)
-    valid &= ~drop
-    valid &= (out >= model.min_range) & (out <= model.max_range)
-    return np.where(valid, np.round(out * 1000.0), 0).astype(np.uint16)
+        edges = cv2.dilate(edges, np.ones((2 * smear + 1,) * 2, np.uint8))
+    out = np.empty(shape, np.uint16)
+    _depth_kernel(z, geo.normal, geo.rays_world, geo.ray_length, geo.ir, ambient_ir, field,
+                  axial, pick, mix, edges, z_min, z_max, model.min_range, model.reliable_range,
+                  model.max_range, model.signal_threshold, model.softness,
+                  model.sun_interference, model.noise_a, model.noise_b,
+                  model.focal_ir * model.baseline, model.subpixel, model.edge_drop,
+                  model.edge_fly, out)
+    return out
+
+
+@njit(cache=True)
+def _depth_kernel(z, normal, rays, ray_length, ir, ambient_ir, field, axial, pick, mix, edges,
+                  z_min, z_max, min_range, reliable_range, max_range, signal_threshold,
+                  softness, sun_interference, noise_a, noise_b, fb, subpixel, edge_drop,
+                  edge_fly, out):
+    span = max_range - reliable_range
+    for i in range(z.shape[0]):
+        for j in range(z.shape[1]):
+            out[i, j] = 0
+            zz = z[i, j]
+            if not (min_range <= zz <= max_range):  # also false for inf (sky)
+                continue
+            cos_inc = abs(normal[i, j, 0] * rays[i, j, 0] + normal[i, j, 1] * rays[i, j, 1]
+                          + normal[i, j, 2] * rays[i, j, 2]) / ray_length[i, j]
+            # Structured light still decodes at oblique incidence: signal ~ sqrt(cos).
+            signal = max(ir[i, j] * np.sqrt(max(cos_inc, 1e-3)) / (zz * zz), 1e-9)
+            threshold = signal_threshold * (1.0 + sun_interference * ambient_ir[i, j])
+            margin = np.log(threshold / signal) / softness
+            p_range = min(max((zz - reliable_range) / span, 1e-4), 1.0 - 1e-4) ** 1.5
+            margin = max(margin, np.log(p_range / (1.0 - p_range)))  # logit: same scale
+            # Drop with probability sigmoid(margin): 1.70 * N(0, 1) approximates the logistic.
+            if 1.70 * field[i, j] < margin:
+                continue
+            noisy = zz + axial[i, j] * (noise_a + noise_b * (zz - 0.4) ** 2)
+            disparity = np.round(fb / max(noisy, 0.1) * subpixel) / subpixel
+            value = fb / max(disparity, 1e-3)
+            if edges[i, j]:
+                if pick[i, j] < edge_drop:
+                    continue
+                if pick[i, j] < edge_drop + edge_fly:  # a flying pixel between the surfaces
+                    lo = z_min[i, j]
+                    value = lo + mix[i, j] * (min(z_max[i, j], max_range) - lo)
+            if min_range <= value <= max_range:
+                out[i, j] = np.uint16(np.round(value * 1000.0))

@@ -11,7 +11,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from adafuse.data.synth.geometry import AxisBox, AxisRect, Ellipsoid, VerticalCylinder
+from adafuse.data.synth.geometry import (
+    AxisBox,
+    AxisRect,
+    Ellipsoid,
+    Pose,
+    RayGrid,
+    VerticalCylinder,
+    screen_bounds,
+)
 from adafuse.data.synth.materials import Material, PosterMaterial
 from adafuse.data.synth.people import Person, PersonAppearance, WalkPath, body_parts
 from adafuse.data.synth.render import ZONE_INDOOR, ZONE_OUTDOOR, SceneObject
@@ -50,6 +58,14 @@ class World:
 
     def zone_of(self, y: float) -> int:
         return ZONE_INDOOR if y < self.door_y else ZONE_OUTDOOR
+
+    def portal(self, pose: Pose, grid: RayGrid):
+        """Where outdoor scenery can appear: everywhere (True) once outside; from inside,
+        the door's screen rectangle (None when the door is out of view)."""
+        if not np.isfinite(self.door_y) or pose.position[1] >= self.door_y:
+            return True
+        door = AxisRect(1, self.door_y, (-DOOR_HALF_WIDTH, 0.0), (DOOR_HALF_WIDTH, DOOR_HEIGHT))
+        return screen_bounds(door.corners(), pose, grid, clip_to_image=True)
 
 
 def _rgb(rng: np.random.Generator, lo: float, hi: float) -> tuple[float, float, float]:

@@ -1,0 +1,245 @@
+"""A Fast R-CNN expert: one backbone CNN for one input modality plus the region head.
+
+Conventions: images are (B, C, H, W) float tensors (already mean-subtracted, and resized; all
+images of a batch share H and W, smaller ones zero padded at the bottom/right); region boxes
+are one (R_i, 4) float tensor per image in ``(x1, y1, x2, y2)`` pixels of that input. Class 0
+is background, 1 is person.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from ..core.errors import AdafuseError
+from ..ops.boxes import BoxCoder, Detections, postprocess_detections
+from .cifarnet import CifarNetBackbone
+from .fast_rcnn import FastRCNNHead
+from .googlenet_xxs import GoogLeNetXXSBackbone
+
+__all__ = [
+    "ARCHITECTURES",
+    "ExpertOutput",
+    "FastRCNNExpert",
+    "UnknownArchitectureError",
+    "build_cifarnet_expert",
+    "build_expert",
+    "build_googlenet_xxs_expert",
+]
+
+PERSON = 1
+
+
+@dataclass
+class ExpertOutput:
+    """Per-region outputs of an expert; rows follow the proposals, image after image.
+
+    Attributes:
+        features: (R, C, 6, 6) the gating network's input for each region (CifarNet: RoI-pooled
+            conv3 maps, C = 64; GoogLeNet-xxs: 1x1/128 conv maps after RoI pooling, C = 128).
+        class_logits: (R, 2).
+        class_probs: (R, 2) softmax of the logits; column 1 is the person probability.
+        box_deltas: (R, 8) class-specific `BoxCoder` deltas, columns 4:8 for person.
+        regions_per_image: number of regions of each image (sums to R), to split the rows.
+    """
+
+    features: Tensor
+    class_logits: Tensor
+    class_probs: Tensor
+    box_deltas: Tensor
+    regions_per_image: tuple[int, ...]
+
+    def split(self, tensor: Tensor) -> tuple[Tensor, ...]:
+        """Split a per-region tensor (R, ...) into one tensor per image."""
+        return torch.split(tensor, list(self.regions_per_image))
+
+
+class FastRCNNExpert(nn.Module):
+    """Backbone + `FastRCNNHead`: scores and regresses region proposals of one modality.
+
+    Args:
+        backbone: module mapping (B, C_in, H, W) to a (B, C, H/s, W/s) feature map; it must
+            have ``out_channels`` and ``stride`` attributes.
+        head: region head whose ``spatial_scale`` is 1 / backbone stride.
+        box_coder: decodes the head's box deltas (default weights (10, 10, 5, 5)).
+    """
+
+    def __init__(
+        self, backbone: nn.Module, head: FastRCNNHead, box_coder: BoxCoder | None = None
+    ) -> None:
+        super().__init__()
+        stride = getattr(backbone, "stride", None)
+        if stride is not None and abs(head.spatial_scale * stride - 1.0) > 1e-6:
+            raise ValueError(
+                f"head spatial_scale {head.spatial_scale} does not match backbone stride {stride}"
+            )
+        self.backbone = backbone
+        self.head = head
+        self.box_coder = box_coder if box_coder is not None else BoxCoder()
+
+    @property
+    def in_channels(self) -> int:
+        return int(self.backbone.in_channels)
+
+    @property
+    def feature_shape(self) -> tuple[int, int, int]:
+        """(C, P, P) of `ExpertOutput.features` per region."""
+        return self.head.feature_shape
+
+    def forward(self, images: Tensor, proposals: Sequence[Tensor]) -> ExpertOutput:
+        """Score regions.
+
+        Args:
+            images: (B, C_in, H, W) float.
+            proposals: B tensors (R_i, 4) of region boxes in input pixels.
+        """
+        if images.ndim != 4 or images.shape[1] != self.in_channels:
+            raise ValueError(
+                f"expected images (B, {self.in_channels}, H, W), got {tuple(images.shape)}"
+            )
+        out = self.head(self.backbone(images), proposals)
+        return ExpertOutput(
+            features=out.features,
+            class_logits=out.class_logits,
+            class_probs=torch.softmax(out.class_logits, dim=1),
+            box_deltas=out.box_deltas,
+            regions_per_image=tuple(int(p.shape[0]) for p in proposals),
+        )
+
+    def person_boxes(self, box_deltas: Tensor, proposals: Sequence[Tensor]) -> Tensor:
+        """Regressed person boxes (R, 4) from (R, 8) deltas and the concatenated proposals."""
+        ref = torch.cat([p.to(box_deltas) for p in proposals]).reshape(-1, 4)
+        return self.box_coder.decode(box_deltas[:, 4 * PERSON : 4 * PERSON + 4], ref)
+
+    @torch.no_grad()
+    def detect(
+        self,
+        images: Tensor,
+        proposals: Sequence[Tensor],
+        score_threshold: float = 0.05,
+        nms_threshold: float = 0.3,
+        max_detections: int = 100,
+        image_sizes: Sequence[tuple[int, int]] | None = None,
+    ) -> list[Detections]:
+        """Detections per image: person-class box regression, clipping, score threshold,
+        NMS at ``nms_threshold`` and at most ``max_detections`` boxes.
+
+        Runs in eval mode (no dropout) and restores the previous mode afterwards.
+        ``image_sizes`` gives each image's (height, width) before padding (default: the batch's
+        H, W) for clipping.
+        """
+        was_training = self.training
+        self.eval()
+        try:
+            out = self(images, proposals)
+        finally:
+            self.train(was_training)
+        if image_sizes is None:
+            image_sizes = [(int(images.shape[-2]), int(images.shape[-1]))] * images.shape[0]
+        boxes = self.person_boxes(out.box_deltas, proposals)
+        scores = out.class_probs[:, PERSON]
+        return [
+            postprocess_detections(b, s, size, score_threshold, nms_threshold, max_detections)
+            for b, s, size in zip(out.split(boxes), out.split(scores), image_sizes, strict=True)
+        ]
+
+    def set_dropout(self, relu_p: float | None = None, fc_p: float | None = None) -> None:
+        """Set dropout after every ReLU of the backbone and the head's conv (``relu_p``) and in
+        the head's FC layers (``fc_p``); None leaves a kind unchanged. Training stage 2 uses
+        (0.1, 0.5) on the frozen experts as augmentation for the gate."""
+        if relu_p is not None:
+            for m in self.backbone.modules():
+                if isinstance(m, nn.Dropout):
+                    m.p = float(relu_p)
+        self.head.set_dropout(relu_p=relu_p, fc_p=fc_p)
+
+
+class UnknownArchitectureError(AdafuseError, ValueError):
+    """An architecture name that is not in `ARCHITECTURES`."""
+
+
+def build_cifarnet_expert(
+    in_channels: int = 3,
+    fc_dropout: float = 0.5,
+    relu_dropout: float = 0.0,
+    num_classes: int = 2,
+    input_std: float = 64.0,
+) -> FastRCNNExpert:
+    """CifarNet expert: RoI pool 6x6 of conv3 (64 ch) at 1/16 -> class (2) and box (8) FC.
+
+    ``input_std``: see `CifarNetBackbone` (64 for mean-subtracted 0-255 inputs)."""
+    backbone = CifarNetBackbone(
+        in_channels=in_channels, relu_dropout=relu_dropout, input_std=input_std
+    )
+    head = FastRCNNHead(
+        backbone.out_channels,
+        spatial_scale=1.0 / backbone.stride,
+        pool_size=6,
+        conv_channels=None,
+        fc_dims=(),
+        fc_dropout=fc_dropout,
+        relu_dropout=relu_dropout,
+        num_classes=num_classes,
+    )
+    return FastRCNNExpert(backbone, head)
+
+
+def build_googlenet_xxs_expert(
+    in_channels: int = 3,
+    fc_dropout: float = 0.7,
+    relu_dropout: float = 0.0,
+    num_classes: int = 2,
+) -> FastRCNNExpert:
+    """GoogLeNet-xxs expert: RoI pool 6x6 of inception 4a (512 ch) at 1/16 -> conv 1x1/128 +
+    ReLU -> FC 1024 + ReLU -> dropout 0.7 -> class (2) and box (8) FC."""
+    backbone = GoogLeNetXXSBackbone(in_channels=in_channels, relu_dropout=relu_dropout)
+    head = FastRCNNHead(
+        backbone.out_channels,
+        spatial_scale=1.0 / backbone.stride,
+        pool_size=6,
+        conv_channels=128,
+        fc_dims=(1024,),
+        fc_dropout=fc_dropout,
+        relu_dropout=relu_dropout,
+        num_classes=num_classes,
+    )
+    return FastRCNNExpert(backbone, head)
+
+
+ARCHITECTURES: dict[str, Callable[..., FastRCNNExpert]] = {
+    "cifarnet": build_cifarnet_expert,
+    "googlenet-xxs": build_googlenet_xxs_expert,
+}
+
+
+def build_expert(
+    arch: str,
+    in_channels: int = 3,
+    *,
+    fc_dropout: float | None = None,
+    relu_dropout: float = 0.0,
+    num_classes: int = 2,
+) -> FastRCNNExpert:
+    """Build an untrained expert by architecture name (a key of `ARCHITECTURES`).
+
+    ``fc_dropout=None`` keeps the architecture's default (CifarNet 0.5, GoogLeNet-xxs 0.7).
+    Raises `UnknownArchitectureError` (a ValueError) naming the valid choices.
+    """
+    try:
+        builder = ARCHITECTURES[arch]
+    except KeyError:
+        choices = ", ".join(repr(k) for k in ARCHITECTURES)
+        raise UnknownArchitectureError(
+            f"unknown expert architecture {arch!r}; choose one of {choices}"
+        ) from None
+    kwargs: dict[str, float | int] = {
+        "in_channels": in_channels,
+        "relu_dropout": relu_dropout,
+        "num_classes": num_classes,
+    }
+    if fc_dropout is not None:
+        kwargs["fc_dropout"] = fc_dropout
+    return builder(**kwargs)

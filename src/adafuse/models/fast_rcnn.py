@@ -1,0 +1,148 @@
+"""Fast R-CNN region head: RoI max pooling, per-region layers, class scores and box deltas.
+
+Region boxes are (R_i, 4) float ``(x1, y1, x2, y2)`` pixels of the network input, one tensor
+per image. Class index 0 is background, 1 is person; box deltas are class specific, laid out
+``[bg dx, dy, dw, dh, person dx, dy, dw, dh]`` (8 outputs for 2 classes) and encoded with
+`adafuse.ops.boxes.BoxCoder`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+from torchvision.ops import roi_pool
+
+__all__ = ["FastRCNNHead", "HeadOutput"]
+
+
+@dataclass
+class HeadOutput:
+    """Per-region outputs of `FastRCNNHead` (R = regions of all images, in image order).
+
+    Attributes:
+        features: (R, C, P, P) the maps the gating network reads: the RoI-pooled maps, or the
+            1x1-conv maps after pooling when the head has ``conv_channels``.
+        class_logits: (R, num_classes).
+        box_deltas: (R, 4 * num_classes).
+    """
+
+    features: Tensor
+    class_logits: Tensor
+    box_deltas: Tensor
+
+
+class FastRCNNHead(nn.Module):
+    """RoI max pool -> [conv 1x1 + ReLU] -> (FC + ReLU + dropout)* -> class / box layers.
+
+    Args:
+        in_channels: channels of the backbone's feature map.
+        spatial_scale: feature-map pixels per input pixel, i.e. 1 / backbone stride (1/16).
+        pool_size: RoI pooling output size (6 -> 6x6 bins).
+        conv_channels: channels of the 1x1 conv after pooling (GoogLeNet-xxs: 128), or None.
+        fc_dims: sizes of the hidden fully connected layers (GoogLeNet-xxs: (1024,); CifarNet:
+            none, the class and box layers read the pooled maps directly).
+        fc_dropout: dropout after each hidden FC layer's ReLU, or on the flattened features
+            when there is no hidden layer (0.7 GoogLeNet-xxs, as its auxiliary classifier;
+            0.5 CifarNet, Fast R-CNN's usual value).
+        relu_dropout: dropout after the 1x1 conv's ReLU (0 = identity; stage 2 sets 0.1).
+        num_classes: 2 (background, person).
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        spatial_scale: float = 1.0 / 16,
+        pool_size: int = 6,
+        conv_channels: int | None = None,
+        fc_dims: Sequence[int] = (1024,),
+        fc_dropout: float = 0.5,
+        relu_dropout: float = 0.0,
+        num_classes: int = 2,
+    ) -> None:
+        super().__init__()
+        if spatial_scale <= 0 or pool_size < 1 or num_classes < 2:
+            raise ValueError(
+                f"bad head settings: spatial_scale={spatial_scale}, pool_size={pool_size}, "
+                f"num_classes={num_classes}"
+            )
+        self.in_channels = in_channels
+        self.spatial_scale = float(spatial_scale)
+        self.pool_size = int(pool_size)
+        self.num_classes = int(num_classes)
+        if conv_channels is not None:
+            self.conv: nn.Module = nn.Sequential(
+                nn.Conv2d(in_channels, conv_channels, 1),
+                nn.ReLU(inplace=True),
+                nn.Dropout(relu_dropout),
+            )
+            self.feature_channels = int(conv_channels)
+        else:
+            self.conv = nn.Identity()
+            self.feature_channels = int(in_channels)
+        layers: list[nn.Module] = [nn.Flatten()]
+        width = self.feature_channels * self.pool_size * self.pool_size
+        for dim in fc_dims:
+            layers += [nn.Linear(width, dim), nn.ReLU(inplace=True), nn.Dropout(fc_dropout)]
+            width = dim
+        if not fc_dims:
+            # With no hidden FC layer (CifarNet: pool -> FC), dropout acts on the output
+            # layers' input, which is what "dropout in the fully connected layers" leaves.
+            layers.append(nn.Dropout(fc_dropout))
+        self.fc = nn.Sequential(*layers)
+        self.cls_score = nn.Linear(width, num_classes)
+        self.bbox_pred = nn.Linear(width, 4 * num_classes)
+        self._init_weights()
+
+    def _init_weights(self) -> None:
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d | nn.Linear):
+                nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
+                nn.init.zeros_(m.bias)
+        # Fast R-CNN's output initialisation: near-uniform class scores and near-zero deltas
+        # (i.e. boxes start as the proposals).
+        nn.init.normal_(self.cls_score.weight, std=0.01)
+        nn.init.normal_(self.bbox_pred.weight, std=0.001)
+        nn.init.zeros_(self.cls_score.bias)
+        nn.init.zeros_(self.bbox_pred.bias)
+
+    @property
+    def feature_shape(self) -> tuple[int, int, int]:
+        """(C, P, P) of `HeadOutput.features` per region."""
+        return (self.feature_channels, self.pool_size, self.pool_size)
+
+    def pool(self, feature_map: Tensor, boxes: Sequence[Tensor]) -> Tensor:
+        """RoI max pooling: (B, C, H', W') and B tensors (R_i, 4) -> (sum R_i, C, P, P)."""
+        # Pool in float32: half precision cannot represent every pixel coordinate of a 640 px
+        # image (bfloat16 rounds 257..512 to even numbers), and the CPU kernel has no bfloat16.
+        fmap = feature_map if feature_map.dtype == torch.float64 else feature_map.float()
+        rois = [b.to(dtype=fmap.dtype, device=fmap.device) for b in boxes]
+        pooled = roi_pool(fmap, rois, self.pool_size, self.spatial_scale)
+        return pooled.to(feature_map.dtype)
+
+    def forward(self, feature_map: Tensor, boxes: Sequence[Tensor]) -> HeadOutput:
+        """Score the regions ``boxes`` (one (R_i, 4) tensor per image) on ``feature_map``."""
+        if len(boxes) != feature_map.shape[0]:
+            raise ValueError(
+                f"got {len(boxes)} box tensors for a batch of {feature_map.shape[0]} images"
+            )
+        features = self.conv(self.pool(feature_map, boxes))
+        hidden = self.fc(features)
+        return HeadOutput(
+            features=features,
+            class_logits=self.cls_score(hidden),
+            box_deltas=self.bbox_pred(hidden),
+        )
+
+    def set_dropout(self, relu_p: float | None = None, fc_p: float | None = None) -> None:
+        """Change dropout probabilities in place (None leaves a kind unchanged)."""
+        if relu_p is not None and isinstance(self.conv, nn.Sequential):
+            for m in self.conv.modules():
+                if isinstance(m, nn.Dropout):
+                    m.p = float(relu_p)
+        if fc_p is not None:
+            for m in self.fc.modules():
+                if isinstance(m, nn.Dropout):
+                    m.p = float(fc_p)

@@ -1,0 +1,142 @@
+"""GoogLeNet-xxs backbone: Inception v1 (Caffe ``bvlc_googlenet``) cut after inception 4a.
+
+These are the layers before the first auxiliary classifier ("softmax0")::
+
+    conv 7x7/64 stride 2 pad 3 -> ReLU -> max pool 3/2 -> LRN(5)
+    conv 1x1/64 -> ReLU -> conv 3x3/192 pad 1 -> ReLU -> LRN(5) -> max pool 3/2
+    inception 3a (64 | 96->128 | 16->32 | pool->32 = 256)
+    inception 3b (128 | 128->192 | 32->96 | pool->64 = 480)
+    max pool 3/2
+    inception 4a (192 | 96->208 | 16->48 | pool->64 = 512)
+
+Pooling rounds sizes up as Caffe does (``ceil_mode=True``). Overall stride 2*2*2*2 = 16; an
+input of 480 x 640 gives a 30 x 40 map. The 5x5 branch really is 5x5 (torchvision's GoogLeNet
+uses 3x3 there; the Caffe model the paper used does not).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from .cifarnet import CIFARNET_STRIDE
+
+__all__ = ["GOOGLENET_XXS_STRIDE", "ConvReLU", "GoogLeNetXXSBackbone", "Inception"]
+
+GOOGLENET_XXS_STRIDE = CIFARNET_STRIDE
+
+
+class ConvReLU(nn.Sequential):
+    """Conv2d -> ReLU -> Dropout(relu_dropout) (identity at p = 0; used in training stage 2)."""
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int,
+        stride: int = 1,
+        padding: int = 0,
+        relu_dropout: float = 0.0,
+    ) -> None:
+        super().__init__(
+            nn.Conv2d(in_channels, out_channels, kernel_size, stride=stride, padding=padding),
+            nn.ReLU(inplace=True),
+            nn.Dropout(relu_dropout),
+        )
+
+
+class Inception(nn.Module):
+    """Inception v1 module: (B, in, H, W) -> (B, c1 + c3 + c5 + pool_proj, H, W).
+
+    Branches: 1x1 | 1x1 (c3_reduce) -> 3x3 | 1x1 (c5_reduce) -> 5x5 | max pool 3/1 -> 1x1,
+    concatenated along channels in that order, as in Caffe.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        c1: int,
+        c3_reduce: int,
+        c3: int,
+        c5_reduce: int,
+        c5: int,
+        pool_proj: int,
+        relu_dropout: float = 0.0,
+    ) -> None:
+        super().__init__()
+        p = relu_dropout
+        self.branch1 = ConvReLU(in_channels, c1, 1, relu_dropout=p)
+        self.branch3 = nn.Sequential(
+            ConvReLU(in_channels, c3_reduce, 1, relu_dropout=p),
+            ConvReLU(c3_reduce, c3, 3, padding=1, relu_dropout=p),
+        )
+        self.branch5 = nn.Sequential(
+            ConvReLU(in_channels, c5_reduce, 1, relu_dropout=p),
+            ConvReLU(c5_reduce, c5, 5, padding=2, relu_dropout=p),
+        )
+        self.branch_pool = nn.Sequential(
+            nn.MaxPool2d(3, stride=1, padding=1, ceil_mode=True),
+            ConvReLU(in_channels, pool_proj, 1, relu_dropout=p),
+        )
+        self.out_channels = c1 + c3 + c5 + pool_proj
+
+    def forward(self, x: Tensor) -> Tensor:
+        return torch.cat(
+            (self.branch1(x), self.branch3(x), self.branch5(x), self.branch_pool(x)), dim=1
+        )
+
+
+class GoogLeNetXXSBackbone(nn.Module):
+    """GoogLeNet-xxs: (B, in_channels, H, W) -> (B, 512, ~H/16, ~W/16) (inception 4a output).
+
+    Args:
+        in_channels: input channels (3, or 6 for RGB + jet-depth channel fusion).
+        lrn_size, lrn_alpha, lrn_beta: LRN of the stem; Caffe GoogLeNet uses (5, 1e-4, 0.75),
+            across channels (PyTorch's `nn.LocalResponseNorm` matches Caffe's formula).
+        relu_dropout: dropout probability after every ReLU (0 = identity; stage 2 sets 0.1).
+
+    Attributes:
+        out_channels: 512.
+        stride: 16.
+    """
+
+    out_channels = 512
+    stride = GOOGLENET_XXS_STRIDE
+
+    def __init__(
+        self,
+        in_channels: int = 3,
+        lrn_size: int = 5,
+        lrn_alpha: float = 1e-4,
+        lrn_beta: float = 0.75,
+        relu_dropout: float = 0.0,
+    ) -> None:
+        super().__init__()
+        if in_channels < 1:
+            raise ValueError(f"in_channels must be positive, got {in_channels}")
+        p = relu_dropout
+        self.in_channels = in_channels
+        self.conv1 = ConvReLU(in_channels, 64, 7, stride=2, padding=3, relu_dropout=p)
+        self.pool1 = nn.MaxPool2d(3, stride=2, ceil_mode=True)
+        self.norm1 = nn.LocalResponseNorm(lrn_size, alpha=lrn_alpha, beta=lrn_beta, k=1.0)
+        self.conv2_reduce = ConvReLU(64, 64, 1, relu_dropout=p)
+        self.conv2 = ConvReLU(64, 192, 3, padding=1, relu_dropout=p)
+        self.norm2 = nn.LocalResponseNorm(lrn_size, alpha=lrn_alpha, beta=lrn_beta, k=1.0)
+        self.pool2 = nn.MaxPool2d(3, stride=2, ceil_mode=True)
+        self.inception3a = Inception(192, 64, 96, 128, 16, 32, 32, relu_dropout=p)
+        self.inception3b = Inception(256, 128, 128, 192, 32, 96, 64, relu_dropout=p)
+        self.pool3 = nn.MaxPool2d(3, stride=2, ceil_mode=True)
+        self.inception4a = Inception(480, 192, 96, 208, 16, 48, 64, relu_dropout=p)
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                # Caffe's "xavier" filler: U(-a, a), a = sqrt(3 / fan_in); bias 0.2 as in
+                # bvlc_googlenet, which keeps ReLUs alive at the start of training.
+                nn.init.kaiming_uniform_(m.weight, nonlinearity="linear")
+                nn.init.constant_(m.bias, 0.2)
+
+    def forward(self, x: Tensor) -> Tensor:
+        """(B, in_channels, H, W) float -> (B, 512, H', W') with H' ~= H/16."""
+        x = self.norm1(self.pool1(self.conv1(x)))
+        x = self.pool2(self.norm2(self.conv2(self.conv2_reduce(x))))
+        x = self.inception3b(self.inception3a(x))
+        return self.inception4a(self.pool3(x))

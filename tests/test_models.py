@@ -1,0 +1,261 @@
+import pytest
+import torch
+from torch import nn
+from torchvision.ops import box_iou
+
+from adafuse.core.errors import AdafuseError
+from adafuse.models import (
+    ARCHITECTURES,
+    CifarNetBackbone,
+    FastRCNNExpert,
+    FastRCNNHead,
+    UnknownArchitectureError,
+    WithinChannelLRN,
+    build_expert,
+)
+
+torch.set_num_threads(2)
+
+
+def _shapes(module: nn.Module, names: list[str], x: torch.Tensor) -> dict[str, tuple]:
+    """Output shape of each named submodule for input x."""
+    shapes: dict[str, tuple] = {}
+    subs = dict(module.named_modules())
+    hooks = [
+        subs[n].register_forward_hook(lambda m, i, o, n=n: shapes.__setitem__(n, tuple(o.shape)))
+        for n in names
+    ]
+    try:
+        with torch.no_grad():
+            module(x)
+    finally:
+        for h in hooks:
+            h.remove()
+    return shapes
+
+
+# Sizes worked out by hand from the layer formulas: conv out = (n + 2p - k) // s + 1,
+# ceil-mode pool 3/2 out = ceil((n - 3) / 2) + 1.
+CIFARNET_LAYERS = ["conv1", "pool1", "norm1", "conv2", "pool2", "norm2", "conv3"]
+CIFARNET_EXPECTED = {
+    (97, 131): [(32, 49, 66), (32, 24, 33), (32, 24, 33), (32, 12, 17), (32, 6, 8), (32, 6, 8),
+                (64, 6, 8)],
+    (480, 640): [(32, 240, 320), (32, 120, 160), (32, 120, 160), (32, 60, 80), (32, 30, 40),
+                 (32, 30, 40), (64, 30, 40)],
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("size", list(CIFARNET_EXPECTED))
+def test_cifarnet_layer_shapes(size):
+    h, w = size
+    batch = 2 if h < 200 else 1
+    net = CifarNetBackbone()
+    shapes = _shapes(net, CIFARNET_LAYERS, torch.zeros(batch, 3, h, w))
+    for name, chw in zip(CIFARNET_LAYERS, CIFARNET_EXPECTED[size], strict=True):
+        assert shapes[name] == (batch, *chw), name
+    assert CifarNetBackbone.output_size(h, w) == CIFARNET_EXPECTED[size][-1][1:]
+
+
+def test_cifarnet_overall_stride_is_16():
+    assert CifarNetBackbone.stride == 16
+    for h in (160, 320, 480, 96):
+        assert CifarNetBackbone.output_size(h, h) == (h // 16, h // 16)
+
+
+GOOGLENET_LAYERS = ["conv1", "pool1", "conv2", "pool2", "inception3a", "inception3b",
+                    "pool3", "inception4a"]  # fmt: skip
+GOOGLENET_EXPECTED = {
+    (97, 131): [(64, 49, 66), (64, 24, 33), (192, 24, 33), (192, 12, 16), (256, 12, 16),
+                (480, 12, 16), (480, 6, 8), (512, 6, 8)],
+    (480, 640): [(64, 240, 320), (64, 120, 160), (192, 120, 160), (192, 60, 80),
+                 (256, 60, 80), (480, 60, 80), (480, 30, 40), (512, 30, 40)],
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("size", list(GOOGLENET_EXPECTED))
+def test_googlenet_xxs_layer_shapes(size):
+    h, w = size
+    net = build_expert("googlenet-xxs").backbone
+    shapes = _shapes(net, GOOGLENET_LAYERS, torch.zeros(1, 3, h, w))
+    for name, chw in zip(GOOGLENET_LAYERS, GOOGLENET_EXPECTED[size], strict=True):
+        assert shapes[name] == (1, *chw), name
+
+
+def test_inception_branch_widths_and_true_5x5():
+    net = build_expert("googlenet-xxs").backbone
+    assert net.inception3a.branch5[1][0].kernel_size == (5, 5)
+    m = net.inception4a
+    assert m.branch1[0].out_channels == 192
+    assert m.branch3[1][0].out_channels == 208
+    assert m.branch5[1][0].out_channels == 48
+    assert m.branch_pool[1][0].out_channels == 64
+    assert m.out_channels == 512
+
+
+def test_cifarnet_parameter_count_by_hand():
+    model = build_expert("cifarnet")
+    conv = (3 * 32 * 25 + 32) + (32 * 32 * 25 + 32) + (32 * 64 * 25 + 64)
+    head = (64 * 36 * 2 + 2) + (64 * 36 * 8 + 8)
+    assert sum(p.numel() for p in model.parameters()) == conv + head
+
+
+def _proposals(h: int, w: int, n: int, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    xy = torch.rand(n, 2, generator=g) * torch.tensor([w * 0.8, h * 0.8])
+    wh = 8 + torch.rand(n, 2, generator=g) * torch.tensor([w * 0.2, h * 0.2])
+    return torch.cat((xy, xy + wh), dim=1)
+
+
+@pytest.mark.parametrize(
+    ("arch", "feature_shape"), [("cifarnet", (64, 6, 6)), ("googlenet-xxs", (128, 6, 6))]
+)
+@pytest.mark.parametrize("in_channels", [3, 6])
+def test_expert_outputs(arch, feature_shape, in_channels):
+    model = build_expert(arch, in_channels=in_channels).eval()
+    images = torch.randn(2, in_channels, 97, 131)
+    props = [_proposals(97, 131, 5, 0), _proposals(97, 131, 3, 1)]
+    with torch.no_grad():
+        out = model(images, props)
+    assert model.feature_shape == feature_shape
+    assert out.features.shape == (8, *feature_shape)
+    assert out.class_logits.shape == (8, 2)
+    assert out.box_deltas.shape == (8, 8)
+    assert out.regions_per_image == (5, 3)
+    for t in (out.features, out.class_logits, out.class_probs, out.box_deltas):
+        assert t.dtype == torch.float32
+        assert torch.isfinite(t).all()
+    torch.testing.assert_close(out.class_probs.sum(1), torch.ones(8))
+    torch.testing.assert_close(out.class_probs, torch.softmax(out.class_logits, 1))
+    assert [t.shape[0] for t in out.split(out.class_probs)] == [5, 3]
+    # Both feature kinds come after a ReLU.
+    assert (out.features >= 0).all()
+
+
+def test_features_of_a_region_depend_on_its_image_only():
+    model = build_expert("cifarnet").eval()
+    images = torch.randn(2, 3, 96, 128)
+    box = torch.tensor([[10.0, 10.0, 60.0, 80.0]])
+    with torch.no_grad():
+        a = model(images, [box, box])
+        images[1] += 5.0
+        b = model(images, [box, box])
+    torch.testing.assert_close(a.features[0], b.features[0])
+    assert not torch.allclose(a.features[1], b.features[1])
+
+
+def test_roi_pooling_reads_the_region_at_one_sixteenth():
+    # A constant feature map except one cell: only regions covering that cell see it.
+    head = FastRCNNHead(1, spatial_scale=1 / 16, fc_dims=())
+    fmap = torch.zeros(1, 1, 30, 40)
+    fmap[0, 0, 10, 20] = 7.0  # input pixels around (x, y) = (320, 160)
+    inside = torch.tensor([[300.0, 140.0, 340.0, 180.0]])
+    outside = torch.tensor([[0.0, 0.0, 100.0, 100.0]])
+    pooled = head.pool(fmap, [torch.cat((inside, outside))])
+    assert pooled.shape == (2, 1, 6, 6)
+    assert pooled[0].max() == 7.0 and pooled[1].max() == 0.0
+
+
+def test_wrong_input_channels_raise():
+    model = build_expert("cifarnet", in_channels=6)
+    with pytest.raises(ValueError, match="6"):
+        model(torch.zeros(1, 3, 96, 128), [torch.tensor([[0.0, 0.0, 10.0, 10.0]])])
+
+
+def test_head_scale_must_match_backbone_stride():
+    with pytest.raises(ValueError, match="stride"):
+        FastRCNNExpert(CifarNetBackbone(), FastRCNNHead(64, spatial_scale=1 / 8, fc_dims=()))
+
+
+def test_unknown_architecture_names_the_choices():
+    with pytest.raises(ValueError, match="'cifarnet', 'googlenet-xxs'") as err:
+        build_expert("resnet")
+    assert "resnet" in str(err.value)
+    assert isinstance(err.value, UnknownArchitectureError)
+    assert isinstance(err.value, AdafuseError)
+    assert set(ARCHITECTURES) == {"cifarnet", "googlenet-xxs"}
+
+
+def test_detect_limits_and_nms():
+    torch.manual_seed(0)
+    model = build_expert("cifarnet")
+    model.train()
+    images = torch.randn(2, 3, 96, 128)
+    props = [_proposals(96, 128, 300, 2), _proposals(96, 128, 50, 3)]
+    dets = model.detect(images, props, score_threshold=0.0, max_detections=100)
+    assert model.training  # mode restored
+    assert len(dets) == 2
+    for det, p in zip(dets, props, strict=True):
+        assert 0 < len(det) <= 100
+        assert det.boxes.shape == (len(det), 4)
+        assert (det.boxes[:, 0::2] <= 128).all() and (det.boxes[:, 1::2] <= 96).all()
+        assert (det.boxes >= 0).all()
+        assert (det.scores[:-1] >= det.scores[1:]).all()
+        iou = box_iou(det.boxes, det.boxes) - torch.eye(len(det))
+        assert iou.max() <= 0.3 + 1e-6
+        assert int(det.region_indices.max()) < p.shape[0]
+    assert len(model.detect(images, props, score_threshold=1.0)[0]) == 0
+
+
+def test_detect_applies_person_box_regression():
+    model = build_expert("cifarnet").eval()
+    nn.init.zeros_(model.head.bbox_pred.weight)
+    with torch.no_grad():
+        # Person dx = 10 * 0.5 -> shift right by half a box width; background deltas unused.
+        model.head.bbox_pred.bias.copy_(torch.tensor([9.0, 9.0, 0.0, 0.0, 5.0, 0.0, 0.0, 0.0]))
+    box = torch.tensor([[20.0, 10.0, 40.0, 50.0]])
+    det = model.detect(torch.randn(1, 3, 96, 128), [box], score_threshold=0.0)[0]
+    torch.testing.assert_close(det.boxes, torch.tensor([[30.0, 10.0, 50.0, 50.0]]))
+
+
+def test_set_dropout_reaches_every_layer_and_eval_ignores_it():
+    model = build_expert("googlenet-xxs").eval()
+    images = torch.randn(1, 3, 96, 128)
+    props = [torch.tensor([[10.0, 10.0, 60.0, 80.0]])]
+    with torch.no_grad():
+        before = model(images, props).class_logits
+        model.set_dropout(relu_p=0.1, fc_p=0.5)
+        after = model(images, props).class_logits
+    torch.testing.assert_close(before, after)
+    drops = [m.p for m in model.modules() if isinstance(m, nn.Dropout)]
+    # 1 stem conv + 2 more stem convs + 3 inception modules x 6 convs + head conv = 22 at 0.1.
+    assert drops.count(0.1) == 22 and drops.count(0.5) == 1
+
+
+def test_within_channel_lrn_hand_computed():
+    lrn = WithinChannelLRN(size=3, alpha=1.0, beta=1.0)
+    x = torch.zeros(1, 1, 3, 3)
+    x[0, 0, 1, 1] = 3.0
+    y = lrn(x)
+    # Centre: 3 / (1 + 1 * 9 / 9) = 1.5; zeros stay zero.
+    assert y[0, 0, 1, 1].item() == pytest.approx(1.5)
+    assert y.sum().item() == pytest.approx(1.5)
+
+
+def test_gradients_reach_the_first_layer():
+    for arch in ARCHITECTURES:
+        model = build_expert(arch)
+        out = model(torch.randn(1, 3, 96, 128), [torch.tensor([[0.0, 0.0, 50.0, 90.0]])])
+        (out.class_logits.sum() + out.box_deltas.sum()).backward()
+        first = next(model.backbone.parameters())
+        assert first.grad is not None and first.grad.abs().sum() > 0, arch
+
+
+def test_roi_pooling_keeps_box_coordinates_exact_in_half_precision():
+    head = FastRCNNHead(1, spatial_scale=1 / 16, fc_dims=())
+    fmap = torch.arange(30 * 40, dtype=torch.float32).reshape(1, 1, 30, 40)
+    # bfloat16 would round x1 = 503 to 504, i.e. feature column round(31.4) = 31 to 32.
+    box = [torch.tensor([[503.0, 97.0, 601.0, 301.0]])]
+    expected = head.pool(fmap, box)
+    got = head.pool(fmap.to(torch.bfloat16), box)
+    assert got.dtype == torch.bfloat16
+    torch.testing.assert_close(got.float(), expected.to(torch.bfloat16).float())
+
+
+def test_detect_clips_to_each_images_own_size():
+    model = build_expert("cifarnet").eval()
+    nn.init.zeros_(model.head.bbox_pred.weight)
+    images = torch.randn(2, 3, 96, 128)
+    box = torch.tensor([[60.0, 40.0, 120.0, 90.0]])
+    dets = model.detect(images, [box, box], score_threshold=0.0, image_sizes=[(96, 128), (80, 100)])
+    torch.testing.assert_close(dets[0].boxes, box)
+    torch.testing.assert_close(dets[1].boxes, torch.tensor([[60.0, 40.0, 100.0, 80.0]]))
