@@ -44,7 +44,7 @@ def main() -> None:
         _child(args.child, args.size, args.workers)
         return
     # Warm the numba cache once so no size pays the one-off compilation.
-    subprocess.run([sys.executable, __file__, "--child", "4", "--size", "160x120"], check=True,
+    subprocess.run([sys.executable, __file__, "--child", "8", "--size", "160x120"], check=True,
                    capture_output=True)
     print(f"InOutDoor-Sim at {args.size}, default preset route")
     print(f"{'frames':>7} {'seconds':>8} {'frames/s':>9} {'peak MiB main':>14} "

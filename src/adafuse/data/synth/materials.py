@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from numba import njit
 
 _NOISE_SIZE = 256
 
@@ -31,14 +32,6 @@ def _make_noise() -> np.ndarray:
 NOISE = _make_noise()
 
 
-def noise_at(u: np.ndarray, v: np.ndarray, scale: float) -> np.ndarray:
-    """Sample the tiled noise at surface coordinates (metres) with ``scale`` texels per metre."""
-    # The noise is 256 texels wide, so masking the low 8 bits wraps it (also for negatives).
-    iu = (u * np.float32(scale)).astype(np.int32) & (_NOISE_SIZE - 1)
-    iv = (v * np.float32(scale)).astype(np.int32) & (_NOISE_SIZE - 1)
-    return NOISE[iv, iu]
-
-
 @dataclass
 class Material:
     """How a surface looks: an albedo pattern, infrared reflectivity and indoor/outdoor zone.
@@ -57,41 +50,13 @@ class Material:
     grain: float = 0.08
     zone: int = 0
 
-    def shade(self, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """World points (N, 3) -> albedo (N, 3) float32 and infrared reflectivity (N,)."""
-        n = len(world)
-        base = np.asarray(self.albedo, np.float32)
-        ir = np.full(n, self.ir, np.float32)
-        if self.pattern == "checker":
-            cell = (np.floor(world[:, 0] / self.period) + np.floor(world[:, 1] / self.period)) % 2
-            alb = np.where(cell[:, None] > 0, base, np.asarray(self.second, np.float32))
-        elif self.pattern == "street":
-            # Road (|x| < 4 m, albedo), sidewalk tiles (4-11 m, second), grass beyond.
-            ax = np.abs(world[:, 0])
-            tile = (np.floor(world[:, 0] / self.period) + np.floor(world[:, 1] / self.period)) % 2
-            walk = np.asarray(self.second, np.float32) * (1.0 - 0.12 * tile[:, None])
-            alb = np.where((ax < 4.0)[:, None], base, walk)
-            alb = np.where((ax > 11.0)[:, None], np.array([0.1, 0.22, 0.07], np.float32), alb)
-            lane = (np.abs(ax - 0.1) < 0.08) & ((world[:, 1] % 6.0) < 3.0)  # dashed centre line
-            alb = np.where(lane[:, None], np.array([0.8, 0.8, 0.75], np.float32), alb)
-            ir = np.where(ax < 4.0, self.ir, 0.55).astype(np.float32)
-        elif self.pattern == "stripes":
-            band = np.floor(world[:, 2] / self.period * 4.0) % 2
-            alb = np.where(band[:, None] > 0, base, np.asarray(self.second, np.float32))
-        elif self.pattern == "windows":
-            # Facade coordinates: along the wall (x or y) and height z; panes 1.2 x 1.5 m.
-            along = world[:, 1] + world[:, 0]
-            pane = ((along % 3.0) > 0.9) & ((world[:, 2] % 3.2) > 1.1) & (world[:, 2] > 1.0)
-            alb = np.where(pane[:, None], np.asarray(self.second, np.float32), base)
-            ir = np.where(pane, 0.01, ir).astype(np.float32)  # glass returns almost no IR
-        elif self.pattern in ("bark", "foliage"):
-            g = noise_at(world[:, 0] + world[:, 1], world[:, 2] * 3.0, 40.0)
-            alb = base * (1.0 + 0.45 * g[:, None])
-        else:
-            alb = np.broadcast_to(base, (n, 3))
-        grain = noise_at(world[:, 0] + world[:, 2], world[:, 1] - world[:, 2], 25.0)
-        alb = np.clip(alb * (1.0 + self.grain * grain[:, None]), 0.0, 1.0)
-        return alb.astype(np.float32), ir
+    def params(self) -> np.ndarray:
+        """This material as one row of the shading table (see `shade_pixels`)."""
+        row = np.zeros(PARAM_SIZE)
+        row[0] = PATTERNS[self.pattern]
+        row[1:4], row[4:7] = self.albedo, self.second
+        row[7], row[8], row[9] = self.period, self.grain, self.ir
+        return row
 
 
 @dataclass
@@ -112,15 +77,90 @@ class PosterMaterial:
     ir: float = 0.6
     zone: int = 0
 
-    def shade(self, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        u = (world[:, self.u_axis] - self.u0) / self.width - 0.5  # [-0.5, 0.5], 0 at the centre
-        v = (world[:, 2] - self.z0) / self.height  # [0, 1] bottom to top
-        bg, skin, shirt, trousers = (np.asarray(c, np.float32) for c in self.colors)
-        alb = np.broadcast_to(bg, (len(u), 3)).copy()
-        head = (u / 0.11) ** 2 + ((v - 0.86) / 0.07) ** 2 < 1.0
-        torso = (np.abs(u) < 0.2) & (v > 0.5) & (v < 0.79)
-        legs = (np.abs(u) < 0.17) & (np.abs(u) > 0.02) & (v > 0.06) & (v <= 0.5)
-        alb[torso] = shirt
-        alb[legs] = trousers
-        alb[head] = skin
-        return alb, np.full(len(u), self.ir, np.float32)
+    def params(self) -> np.ndarray:
+        row = np.zeros(PARAM_SIZE)
+        row[0] = PATTERNS["poster"]
+        row[9] = self.ir
+        row[10:15] = (self.u_axis, self.u0, self.z0, self.width, self.height)
+        row[15:27] = np.asarray(self.colors, np.float64).ravel()
+        return row
+
+
+# Shading-table layout: pattern code, albedo (3), second colour (3), period, grain, ir,
+# poster u axis, u0, z0, width, height, poster colours (4 x 3: background, skin, shirt, trousers).
+PATTERNS = {"solid": 0, "checker": 1, "street": 2, "stripes": 3, "windows": 4, "bark": 5,
+            "foliage": 5, "poster": 6}
+PARAM_SIZE = 27
+
+
+def shade_pixels(owner: np.ndarray, world: np.ndarray, table: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Albedo (H, W, 3) and infrared reflectivity (H, W) of every pixel.
+
+    owner: (H, W) int32 row of ``table`` (from `Material.params`) per pixel, 0 = sky.
+    world: (H, W, 3) float32 hit points. Only visible pixels are shaded (deferred shading).
+    """
+    albedo = np.zeros(world.shape, np.float32)
+    ir = np.zeros(owner.shape, np.float32)
+    _shade_kernel(owner, world, np.ascontiguousarray(table), NOISE, albedo, ir)
+    return albedo, ir
+
+
+@njit(cache=True, fastmath=True)
+def _noise(u, v, scale, noise):
+    return noise[int(v * scale) & (_NOISE_SIZE - 1), int(u * scale) & (_NOISE_SIZE - 1)]
+
+
+@njit(cache=True, fastmath=True)
+def _shade_kernel(owner, world, table, noise, albedo, ir):
+    for i in range(owner.shape[0]):
+        for j in range(owner.shape[1]):
+            m = owner[i, j]
+            if m == 0:
+                continue
+            p = table[m]
+            x, y, z = world[i, j, 0], world[i, j, 1], world[i, j, 2]
+            code = int(p[0])
+            r, g, b = p[1], p[2], p[3]
+            refl = p[9]
+            second = False
+            factor = 1.0
+            if code == 1:  # checker tiles on the ground plane
+                second = (np.floor(x / p[7]) + np.floor(y / p[7])) % 2 == 0
+            elif code == 2:  # road |x| < 4 m, sidewalk tiles to 11 m, grass beyond
+                ax = abs(x)
+                if ax >= 4.0:
+                    tile = (np.floor(x / p[7]) + np.floor(y / p[7])) % 2
+                    r, g, b = p[4], p[5], p[6]
+                    factor = 1.0 - 0.12 * tile
+                    refl = 0.55
+                    if ax > 11.0:
+                        r, g, b, factor = 0.1, 0.22, 0.07, 1.0
+                elif abs(ax - 0.1) < 0.08 and (y % 6.0) < 3.0:  # dashed centre line
+                    r, g, b = 0.8, 0.8, 0.75
+            elif code == 3:  # horizontal stripes (clothing)
+                second = np.floor(z / p[7] * 4.0) % 2 == 0
+            elif code == 4:  # facade with glass panes 2.1 x 2.1 m every 3 x 3.2 m
+                if ((y + x) % 3.0) > 0.9 and (z % 3.2) > 1.1 and z > 1.0:
+                    second = True
+                    refl = 0.01  # glass returns almost no infrared
+            elif code == 5:  # bark, foliage
+                factor = 1.0 + 0.45 * _noise(x + y, z * 3.0, 40.0, noise)
+            elif code == 6:  # poster of a person
+                u = ((x if p[10] == 0 else y) - p[11]) / p[13] - 0.5
+                v = (z - p[12]) / p[14]
+                k = 0  # background
+                if (u / 0.11) ** 2 + ((v - 0.86) / 0.07) ** 2 < 1.0:
+                    k = 1
+                elif abs(u) < 0.2 and 0.5 < v < 0.79:
+                    k = 2
+                elif 0.02 < abs(u) < 0.17 and 0.06 < v <= 0.5:
+                    k = 3
+                r, g, b = p[15 + 3 * k], p[16 + 3 * k], p[17 + 3 * k]
+            if second:
+                r, g, b = p[4], p[5], p[6]
+            grain = 1.0 + p[8] * _noise(x + z, y - z, 25.0, noise)
+            albedo[i, j, 0] = min(max(r * factor * grain, 0.0), 1.0)
+            albedo[i, j, 1] = min(max(g * factor * grain, 0.0), 1.0)
+            albedo[i, j, 2] = min(max(b * factor * grain, 0.0), 1.0)
+            ir[i, j] = refl

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from adafuse.data.synth.geometry import CastTarget, Pose, RayGrid, screen_bounds
+from adafuse.data.synth.materials import PARAM_SIZE, shade_pixels
 
 ZONE_INDOOR, ZONE_OUTDOOR, ZONE_SKY = 0, 1, 2
 
@@ -22,7 +23,7 @@ class SceneObject:
     """One primitive with its material; ``person`` >= 0 marks a body part of that person."""
 
     shape: object  # a geometry primitive with corners() and intersect()
-    material: object  # a Material or PosterMaterial with shade() and zone
+    material: object  # a Material or PosterMaterial: params() for the shading table, zone
     person: int = -1
 
 
@@ -101,37 +102,23 @@ def render(objects: list[SceneObject], pose: Pose, grid: RayGrid,
     world = tgt.origin.astype(np.float32) + np.where(finite, depth, 0.0)[..., None] * rays_img
 
     # Per-object tables, with a sentinel row 0 for "nothing hit" (the sky).
-    materials: list = []
-    material_index: dict[int, int] = {}
+    rows: list[np.ndarray] = [np.zeros(PARAM_SIZE)]
+    material_row: dict[int, int] = {}
     mat_of_obj = np.zeros(len(objects) + 1, np.int32)
     zone_of_obj = np.full(len(objects) + 1, ZONE_SKY, np.int8)
     person_of_obj = np.full(len(objects) + 1, -1, np.int16)
     for i, obj in enumerate(objects):
         key = id(obj.material)
-        if key not in material_index:
-            material_index[key] = len(materials) + 1
-            materials.append(obj.material)
-        mat_of_obj[i + 1] = material_index[key]
+        if key not in material_row:
+            material_row[key] = len(rows)
+            rows.append(obj.material.params())
+        mat_of_obj[i + 1] = material_row[key]
         zone_of_obj[i + 1] = obj.material.zone
         person_of_obj[i + 1] = obj.person
     owner = tgt.index + 1
     zone = zone_of_obj[owner]
     person = person_of_obj[owner]
-
-    # Deferred shading: one texture evaluation per material over the pixels it owns.
-    albedo = np.zeros((h, w, 3), np.float32)
-    ir = np.zeros((h, w), np.float32)
-    mat = mat_of_obj[owner].ravel()
-    order = np.argsort(mat, kind="stable")
-    ids, starts = np.unique(mat[order], return_index=True)
-    ends = np.append(starts[1:], len(order))
-    world_flat = world.reshape(-1, 3)
-    albedo_flat, ir_flat = albedo.reshape(-1, 3), ir.ravel()
-    for m, s, e in zip(ids, starts, ends, strict=True):
-        if m == 0:
-            continue
-        pix = order[s:e]
-        albedo_flat[pix], ir_flat[pix] = materials[m - 1].shade(world_flat[pix])
+    albedo, ir = shade_pixels(mat_of_obj[owner], world, np.stack(rows))
     return GeometryBuffers(
         depth=depth, normal=tgt.normal, albedo=albedo, ir=ir, zone=zone, world=world,
         person=person, rays_world=rays_img, ray_length=grid.ray_length, amodal=amodal,
