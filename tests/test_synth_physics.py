@@ -67,7 +67,7 @@ def test_nothing_hit_is_sky():
 def test_person_box_matches_pinhole_projection():
     person = standing_person(0, 0.0, 4.0)
     geo = render(person.parts(0.0), POSE, GRID)
-    anns = annotate_people(geo, [person], None, K, GroundTruthPolicy())
+    anns = annotate_people(geo, [person], K, GroundTruthPolicy())
     assert len(anns) == 1
     x0, y0, x1, y1 = anns[0]["bbox_xyxy"]
     # Stature 1.75 m at ~4 m with f = 131.25 px: about 57 px tall; feet below the horizon.
@@ -85,14 +85,14 @@ def test_occluded_and_truncated_people_are_flagged_ignore():
     blocker = SceneObject(AxisBox(np.array([-3.0, 3.0, 0.0]), np.array([0.0, 3.2, 3.0])),
                           Material(albedo=(0.5,) * 3))
     geo = render([blocker, *person.parts(0.0)], POSE, GRID)
-    ann = annotate_people(geo, [person], None, K, GroundTruthPolicy())[0]
+    ann = annotate_people(geo, [person], K, GroundTruthPolicy())[0]
     assert 0.3 < ann["visible_fraction"] < 0.7
     assert ann["occluded"] and ann["ignore"]
 
     # Far to the right at the image border: partly outside the view.
     edge = standing_person(1, 4.0 * (K.width - K.cx) / K.fx, 4.0)
     geo = render(edge.parts(0.0), POSE, GRID)
-    ann = annotate_people(geo, [edge], None, K, GroundTruthPolicy())[0]
+    ann = annotate_people(geo, [edge], K, GroundTruthPolicy())[0]
     assert ann["truncated"] and ann["ignore"]
     assert ann["bbox_xyxy"][2] == K.width
 

@@ -18,6 +18,7 @@ import json
 import multiprocessing as mp
 import os
 import shutil
+import sys
 import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -150,7 +151,9 @@ def generate_dataset(out: str | Path, cfg: SynthConfig, overwrite: bool = False,
         workers = workers or min(len(SEQUENCES), os.cpu_count() or 1)
         total = sum(cfg.frames)
         cfg_dict = asdict(cfg)
-        bar = tqdm(total=total, desc="synth", unit="frame", disable=not progress)
+        # In a log file (not a terminal) a bar that redraws ten times a second is noise.
+        bar = tqdm(total=total, desc="synth", unit="frame", disable=not progress,
+                   mininterval=0.1 if sys.stderr.isatty() else 5.0)
         # The longest sequences first, so the pool finishes them together.
         order = sorted(range(len(SEQUENCES)), key=lambda i: -cfg.frames[i])
         if workers <= 1:

@@ -137,11 +137,11 @@ def generate_frames(spec: SequenceSpec, n_frames: int, frame_step: int,
             "blur_px": round(shot.blur_px, 2),
             "robot_motion": seg.motion,
         }
-        people = annotate_people(geo, present, state, intrinsics, policy)
+        people = annotate_people(geo, present, intrinsics, policy)
         yield Frame(i, round(time, 4), shot.image, depth_mm, conditions, people)
 
 
-def annotate_people(geo: GeometryBuffers, present: list, state, intrinsics: Intrinsics,
+def annotate_people(geo: GeometryBuffers, present: list, intrinsics: Intrinsics,
                     policy: GroundTruthPolicy) -> list[dict]:
     """Boxes of the visible part of each person, with visibility measured from the render."""
     counts = np.bincount(geo.person.ravel().astype(np.int64) + 1)

@@ -30,11 +30,6 @@ def rotation_x(angle: float) -> np.ndarray:
     return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
 
-def rotation_y(angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
 def rotation_z(angle: float) -> np.ndarray:
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -109,10 +104,6 @@ class Pose:
 
     rotation: np.ndarray  # (3, 3)
     position: np.ndarray  # (3,)
-
-    def world_to_camera(self, points: np.ndarray) -> np.ndarray:
-        """(..., 3) world points -> (..., 3) camera-frame points."""
-        return (points - self.position) @ self.rotation
 
 
 # --------------------------------------------------------------------------------------------

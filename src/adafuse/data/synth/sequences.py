@@ -52,7 +52,7 @@ SEQUENCES = (
         _seg(0.1, "drive", "dark"), _seg(0.25, "drive", "out"), _seg(0.1, "turn", "out"),
         _seg(0.2, "shake", "out"))),
     SequenceSpec("seq2", "val", "midday", (
-        _seg(0.12, "drive", "dark"), _seg(0.1, "shake", "dark"), _seg(0.28, "drive", "bright"),
+        _seg(0.1, "drive", "dark"), _seg(0.16, "shake", "dark"), _seg(0.24, "drive", "bright"),
         _seg(0.25, "drive", "out"), _seg(0.1, "turn", "out"), _seg(0.15, "shake", "out"))),
     SequenceSpec("seq3", "test", "dusk", (
         _seg(0.18, "drive", "bright"), _seg(0.06, "turn", "bright"), _seg(0.14, "drive", "dark"),
@@ -127,7 +127,7 @@ class Trajectory:
         self.x = np.clip(self.x, -0.8, 0.8)
         shaking = np.array([spec.segments[i].motion == "shake" for i in seg_index], float)
         shaking = np.convolve(np.pad(shaking, 7, mode="edge"), k, mode="valid")
-        amp_scale = 0.0015 + 0.02 * shaking + 0.0015 * (speed > 0.1)
+        amp_scale = 0.0015 + 0.03 * shaking + 0.0015 * (speed > 0.1)
         phases = rng.uniform(0, 2 * np.pi, (3, 4))
         base_amp = np.array([1.0, 0.6, 0.4, 0.25])
         self.pitch = np.radians(-2.0) + amp_scale * _shake_angles(t, base_amp, phases[0])

@@ -56,9 +56,6 @@ class World:
             objs.extend(p.parts(time))
         return objs, present
 
-    def zone_of(self, y: float) -> int:
-        return ZONE_INDOOR if y < self.door_y else ZONE_OUTDOOR
-
     def portal(self, pose: Pose, grid: RayGrid):
         """Where outdoor scenery can appear: everywhere (True) once outside; from inside,
         the door's screen rectangle (None when the door is out of view)."""
