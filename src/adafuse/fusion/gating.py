@@ -1,0 +1,104 @@
+"""Gating networks: per region, one logit per expert from the experts' concatenated features.
+
+The input r(x) is the concatenation along channels of the M experts' per-region maps, each
+(R, C, P, P) (CifarNet experts: RoI-pooled conv3 maps, C = 64; GoogLeNet-xxs: the 1x1/128 conv
+maps after RoI pooling, C = 128; P = 6). The output is (R, M) logits xi; `mixture.gate_weights`
+turns them into g = softmax(xi).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+__all__ = ["GATES", "CifarNetGate", "GoogLeNetGate", "build_gate", "concat_features"]
+
+
+def concat_features(features: Sequence[Tensor], present: Tensor | None = None) -> Tensor:
+    """(R, C, P, P) per expert -> (R, M*C, P, P). Missing experts' blocks are zeros.
+
+    ``present``: (M,) bool. Zeros are what a gate trained with sensor dropout sees for a missing
+    sensor; its weight is removed by `gate_weights` in any case.
+    """
+    if present is None:
+        return torch.cat(list(features), dim=1)
+    blocks = [f if bool(p) else torch.zeros_like(f) for f, p in zip(features, present, strict=True)]
+    return torch.cat(blocks, dim=1)
+
+
+class CifarNetGate(nn.Module):
+    """The paper's gate for CifarNet experts: flatten -> FC ``hidden`` + ReLU -> FC M.
+
+    Args:
+        num_experts: M.
+        feature_channels: C of each expert's maps (64 for CifarNet).
+        pool_size: P (6).
+        hidden: width of the hidden layer (64 in the paper).
+    """
+
+    def __init__(self, *, num_experts: int, feature_channels: int = 64, pool_size: int = 6,
+                 hidden: int = 64) -> None:
+        super().__init__()
+        if num_experts < 2:
+            raise ValueError(f"a gate needs at least 2 experts, got {num_experts}")
+        self.num_experts = num_experts
+        self.layers = nn.Sequential(
+            nn.Flatten(),
+            nn.Linear(num_experts * feature_channels * pool_size * pool_size, hidden),
+            nn.ReLU(inplace=True),
+            nn.Linear(hidden, num_experts),
+        )
+
+    def forward(self, features: Sequence[Tensor], present: Tensor | None = None) -> Tensor:
+        """M tensors (R, C, P, P) -> (R, M) gate logits."""
+        return self.layers(concat_features(features, present))
+
+
+class GoogLeNetGate(nn.Module):
+    """The gate for GoogLeNet-xxs experts (paper and release): conv 3x3/``conv_channels`` (no
+    padding) + ReLU -> FC ``hidden`` + ReLU -> FC M.
+
+    Args:
+        num_experts: M.
+        feature_channels: C of each expert's maps (128: the 1x1 conv after RoI pooling).
+        pool_size: P (6, so the conv leaves 4x4).
+        conv_channels: 128. hidden: 128.
+    """
+
+    def __init__(self, *, num_experts: int, feature_channels: int = 128, pool_size: int = 6,
+                 conv_channels: int = 128, hidden: int = 128) -> None:
+        super().__init__()
+        if num_experts < 2:
+            raise ValueError(f"a gate needs at least 2 experts, got {num_experts}")
+        if pool_size < 3:
+            raise ValueError(f"pool_size must be at least 3 for the 3x3 conv, got {pool_size}")
+        self.num_experts = num_experts
+        side = pool_size - 2
+        self.layers = nn.Sequential(
+            nn.Conv2d(num_experts * feature_channels, conv_channels, 3),
+            nn.ReLU(inplace=True),
+            nn.Flatten(),
+            nn.Linear(conv_channels * side * side, hidden),
+            nn.ReLU(inplace=True),
+            nn.Linear(hidden, num_experts),
+        )
+
+    def forward(self, features: Sequence[Tensor], present: Tensor | None = None) -> Tensor:
+        """M tensors (R, C, P, P) -> (R, M) gate logits."""
+        return self.layers(concat_features(features, present))
+
+
+# The gate that goes with each expert architecture.
+GATES: dict[str, type[nn.Module]] = {"cifarnet": CifarNetGate, "googlenet-xxs": GoogLeNetGate}
+
+
+def build_gate(arch: str, num_experts: int, feature_channels: int, pool_size: int = 6
+               ) -> nn.Module:
+    """The paper's gate for experts of architecture ``arch``."""
+    if arch not in GATES:
+        raise ValueError(f"unknown expert architecture {arch!r} for a gate; choose one of "
+                         + ", ".join(repr(k) for k in GATES))
+    return GATES[arch](num_experts=num_experts, feature_channels=feature_channels,
+                       pool_size=pool_size)

@@ -1,0 +1,106 @@
+"""Fusion arithmetic on hand numbers, gate shapes, missing sensors, gradients."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from adafuse.fusion import (
+    CifarNetGate,
+    GoogLeNetGate,
+    LateFusionHead,
+    average_probs,
+    build_gate,
+    gate_weights,
+    mixture_nll,
+    mixture_probs,
+    switching_probs,
+)
+
+
+def test_fused_probability_matches_the_method_sheet_example():
+    # g = (0.55, 0.35, 0.10), p(c) = (0.25, 0.6, 0.8) -> 0.55*0.25 + 0.35*0.6 + 0.1*0.8 = 0.4275
+    g = torch.tensor([[0.55, 0.35, 0.10]])
+    p_c = torch.tensor([0.25, 0.6, 0.8])
+    probs = torch.stack([1 - p_c, p_c], dim=1).unsqueeze(0)  # (1, 3, 2)
+    fused = mixture_probs(g, probs)
+    assert fused[0, 1].item() == pytest.approx(0.4275)
+    assert fused.sum().item() == pytest.approx(1.0)
+    assert mixture_nll(g, probs, torch.tensor([1])).item() == pytest.approx(-math.log(0.4275))
+
+
+def test_gate_weights_renormalise_over_present_experts():
+    logits = torch.log(torch.tensor([[0.5, 0.3, 0.2]]))
+    assert torch.allclose(gate_weights(logits), torch.tensor([[0.5, 0.3, 0.2]]))
+    w = gate_weights(logits, present=torch.tensor([True, False, True]))
+    assert torch.allclose(w, torch.tensor([[0.5 / 0.7, 0.0, 0.2 / 0.7]]))
+    with pytest.raises(ValueError):
+        gate_weights(logits, present=torch.tensor([False, False, False]))
+
+
+def test_average_and_switching_baselines():
+    probs = torch.tensor([[[0.9, 0.1], [0.3, 0.7], [0.6, 0.4]]])  # one region, three experts
+    assert torch.allclose(average_probs(probs), torch.tensor([[0.6, 0.4]]))
+    # Without the second expert: (0.9 + 0.6) / 2, (0.1 + 0.4) / 2.
+    avg = average_probs(probs, present=torch.tensor([True, False, True]))
+    assert torch.allclose(avg, torch.tensor([[0.75, 0.25]]))
+    w = torch.tensor([[0.2, 0.5, 0.3]])
+    assert torch.equal(switching_probs(w, probs), torch.tensor([[0.3, 0.7]]))
+
+
+def test_mixture_loss_lets_one_confident_expert_carry_the_region():
+    # Expert 0 is confidently right, expert 1 confidently wrong; a gate trusting expert 0
+    # makes the mixture likelihood high, which the loss rewards.
+    probs = torch.tensor([[[0.01, 0.99], [0.99, 0.01]]])
+    label = torch.tensor([1])
+    good = mixture_nll(torch.tensor([[0.9, 0.1]]), probs, label)
+    bad = mixture_nll(torch.tensor([[0.1, 0.9]]), probs, label)
+    assert good < bad
+
+
+@pytest.mark.parametrize("gate_cls, channels", [(CifarNetGate, 64), (GoogLeNetGate, 128)])
+@pytest.mark.parametrize("experts", [2, 3])
+def test_gates_give_one_logit_per_expert_and_learn(gate_cls, channels, experts):
+    torch.manual_seed(0)
+    gate = gate_cls(num_experts=experts, feature_channels=channels)
+    feats = [torch.randn(5, channels, 6, 6) for _ in range(experts)]
+    logits = gate(feats)
+    assert logits.shape == (5, experts)
+    # Expert 0 always right, the others always wrong: training the gate must raise g_0.
+    probs = torch.zeros(5, experts, 2)
+    probs[:, 0, 1] = 0.95
+    probs[:, 0, 0] = 0.05
+    probs[:, 1:, 0] = 0.95
+    probs[:, 1:, 1] = 0.05
+    labels = torch.ones(5, dtype=torch.long)
+    opt = torch.optim.SGD(gate.parameters(), lr=0.05)
+    before = gate_weights(gate(feats))[:, 0].mean().item()
+    for _ in range(30):
+        opt.zero_grad()
+        mixture_nll(gate_weights(gate(feats)), probs, labels).backward()
+        opt.step()
+    assert gate_weights(gate(feats))[:, 0].mean().item() > before + 0.2
+
+
+def test_missing_expert_features_are_zeros_for_the_gate_and_late_fusion_refuses():
+    torch.manual_seed(0)
+    gate = CifarNetGate(num_experts=2, feature_channels=4)
+    feats = [torch.randn(3, 4, 6, 6), torch.randn(3, 4, 6, 6)]
+    present = torch.tensor([True, False])
+    zeroed = [feats[0], torch.zeros_like(feats[1])]
+    assert torch.allclose(gate(feats, present), gate(zeroed))
+    late = LateFusionHead(num_experts=2, feature_channels=4)
+    assert late(feats).shape == (3, 2)
+    with pytest.raises(ValueError, match="late fusion needs every expert"):
+        late(feats, present)
+
+
+def test_build_gate_choices():
+    assert isinstance(build_gate("cifarnet", 2, 64), CifarNetGate)
+    assert isinstance(build_gate("googlenet-xxs", 3, 128), GoogLeNetGate)
+    with pytest.raises(ValueError, match="cifarnet"):
+        build_gate("resnet", 2, 64)
+    with pytest.raises(ValueError, match="at least 2"):
+        CifarNetGate(num_experts=1)
