@@ -1,0 +1,587 @@
+"""Training stage 1: one Fast R-CNN expert on one modality, alone.
+
+Solver (METHOD.md, the release's settings): SGD, momentum 0.9, learning rate 0.001, biases at
+twice the learning rate (Fast R-CNN's ``lr_mult: 2``), CifarNet's conv1 at 1/64**2 of it (see
+ARCH_SOLVER_DEFAULTS), weight decay by architecture (CifarNet
+0.004, GoogLeNet-xxs 0.0002), a step schedule (CifarNet x0.1 every 60000 steps, GoogLeNet-xxs
+x0.96 every 30000). A step is one batch of 2 images per process with 64 sampled regions each
+(128 per batch, 25% foreground). No flipping.
+
+Reproducibility: the model is initialised from ``seed``; the image order of each epoch is
+DistributedSampler's permutation of ``(seed, epoch)``; before each step the torch generators
+(dropout) and the region sampler's generator are seeded from ``(seed, step, rank)``. A run
+therefore depends only on the step reached, so ``--resume`` from a checkpoint continues to the
+same weights, bit for bit, as an uninterrupted run on the same machine and thread count.
+
+Distributed: when started by ``torchrun`` (``WORLD_SIZE`` > 1) the process group is created
+(gloo on CPU, NCCL on CUDA), the model wrapped in DistributedDataParallel and the training set
+sharded with a DistributedSampler; only rank 0 writes logs, checkpoints and evaluations. An
+already initialised process group is used as is.
+
+Outputs in RUN_DIR: ``config.json`` (resolved config), ``log.csv`` (loss, learning rate, speed,
+validation AP), ``checkpoint.safetensors`` (latest, atomic), ``model.safetensors`` (final
+weights), ``test_eval.json`` (test-split AP at IoU 0.6 overall and per condition), ``tb/``
+(TensorBoard, if installed).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import platform
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import Tensor, nn
+from torch.utils.data import DataLoader, DistributedSampler
+from tqdm import tqdm
+
+from adafuse.core.errors import AdafuseError
+from adafuse.data.flow import FlowSettings
+from adafuse.data.loader import Batch, DetectionDataset, collate_samples, load_dataset_index
+from adafuse.data.modalities import get_modality
+from adafuse.engine.checkpoint import (
+    load_checkpoint,
+    restore_rng_state,
+    save_checkpoint,
+    save_weights,
+    tensor_digest,
+)
+from adafuse.engine.simple_eval import APResult, ImageResult, evaluate_by_condition
+from adafuse.models import ARCHITECTURES, FastRCNNExpert, build_expert, fast_rcnn_loss
+from adafuse.models.losses import FastRCNNLoss
+from adafuse.ops import RegionSampler, SlidingWindowProposals, geometric_heights
+
+__all__ = [
+    "ARCH_SOLVER_DEFAULTS",
+    "TrainExpertConfig",
+    "TrainResult",
+    "build_proposals",
+    "build_train_config",
+    "config_from_run",
+    "detect_dataset",
+    "evaluate_expert",
+    "resolve_device",
+    "train_expert",
+    "training_step",
+]
+
+# The release's solver settings per architecture (METHOD.md, "Solvers").
+# ``first_conv_lr_mult``: CifarNet's conv1 is initialised for inputs of std ~64 (mean-subtracted
+# 0-255 pixels, models/cifarnet.py ``input_std``), i.e. 64x smaller weights receiving 64x larger
+# gradients than for unit-scale inputs, so plain SGD would move it 64**2 times faster than the
+# rest of the network (it diverges within ~10 steps at lr 0.001). Scaling its learning rate by
+# 1 / 64**2 makes the update exactly that of training on unit-scale inputs.
+ARCH_SOLVER_DEFAULTS: dict[str, dict[str, float]] = {
+    "cifarnet": {"weight_decay": 0.004, "lr_step": 60000, "lr_gamma": 0.1,
+                 "first_conv_lr_mult": 1.0 / 64.0**2},
+    "googlenet-xxs": {"weight_decay": 0.0002, "lr_step": 30000, "lr_gamma": 0.96,
+                      "first_conv_lr_mult": 1.0},
+}
+CHECKPOINT_NAME = "checkpoint.safetensors"
+# Settings that may change between a run and its --resume (they do not change the weights).
+_RESUMABLE_KEYS = {"iters", "val_every", "checkpoint_every", "log_every", "workers", "device",
+                   "test_eval", "max_eval_images", "progress"}
+
+
+@dataclass(frozen=True)
+class TrainExpertConfig:
+    """The resolved settings of a stage-1 run (written to RUN_DIR/config.json and into every
+    checkpoint). Build it with `build_train_config`, which fills the architecture defaults."""
+
+    data: str
+    modality: str
+    arch: str
+    out: str
+    iters: int = 2000
+    lr: float = 0.001
+    momentum: float = 0.9
+    weight_decay: float = 0.004
+    lr_step: int = 60000
+    lr_gamma: float = 0.1
+    first_conv_lr_mult: float = 1.0 / 64.0**2
+    seed: int = 0
+    device: str = "auto"
+    scale: float = 1.0
+    images_per_batch: int = 2
+    regions_per_image: int = 64
+    fg_fraction: float = 0.25
+    val_every: int = 500
+    checkpoint_every: int = 500
+    log_every: int = 20
+    workers: int = 1
+    flow_method: str = "auto"
+    # Sliding windows for an image of height H: heights from proposal_min_height * H / 480 to
+    # proposal_max_height * H / 480 (the defaults of adafuse.ops tuned for 640x480, scaled).
+    proposal_min_height: float = 32.0
+    proposal_max_height: float = 480.0
+    proposal_height_step: float = 1.48
+    test_eval: bool = True
+    max_eval_images: int | None = None
+    progress: bool = True
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def build_train_config(**settings: Any) -> TrainExpertConfig:
+    """Validate settings and fill architecture defaults (``weight_decay``, ``lr_step``,
+    ``lr_gamma``, ``first_conv_lr_mult`` left as None take the arch's value). Raises
+    AdafuseError naming the bad argument."""
+    arch = settings.get("arch")
+    if arch not in ARCHITECTURES:
+        raise AdafuseError(
+            f"unknown --arch {arch!r}; choose one of {', '.join(ARCHITECTURES)}"
+        )
+    get_modality(str(settings.get("modality")))
+    for key, value in ARCH_SOLVER_DEFAULTS[arch].items():
+        if settings.get(key) is None:
+            settings[key] = value
+    settings = {k: v for k, v in settings.items() if v is not None}
+    try:
+        cfg = TrainExpertConfig(**settings)
+    except TypeError as exc:
+        raise AdafuseError(f"bad training setting: {exc}") from None
+    checks = [
+        (cfg.iters >= 1, "--iters must be >= 1"),
+        (cfg.lr > 0, "--lr must be positive"),
+        (0 <= cfg.momentum < 1, "--momentum must be in [0, 1)"),
+        (cfg.weight_decay >= 0, "--weight-decay must be >= 0"),
+        (cfg.lr_step >= 1, "--lr-step must be >= 1"),
+        (cfg.first_conv_lr_mult > 0, "--first-conv-lr-mult must be positive"),
+        (0 < cfg.lr_gamma <= 1, "--lr-gamma must be in (0, 1]"),
+        (0 < cfg.scale <= 4, "--scale must be in (0, 4]"),
+        (cfg.images_per_batch >= 1, "--images-per-batch must be >= 1"),
+        (cfg.regions_per_image >= 1, "--regions-per-image must be >= 1"),
+        (cfg.val_every >= 0, "--val-every must be >= 0 (0 = only at the end)"),
+        (cfg.checkpoint_every >= 1, "--checkpoint-every must be >= 1"),
+        (cfg.workers >= 0, "--workers must be >= 0"),
+    ]
+    for ok, message in checks:
+        if not ok:
+            raise AdafuseError(message)
+    return cfg
+
+
+def resolve_device(name: str, local_rank: int = 0) -> torch.device:
+    """``auto`` -> ``cuda:<local_rank>`` if CUDA is available, else ``cpu``."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise AdafuseError(f"--device {name}: CUDA is not available on this machine")
+        return torch.device(name if ":" in name else f"cuda:{local_rank}")
+    if name != "cpu":
+        raise AdafuseError(f"--device must be auto, cpu or cuda[:N], got {name!r}")
+    return torch.device("cpu")
+
+
+def build_proposals(cfg: TrainExpertConfig, image_height: int) -> SlidingWindowProposals:
+    """Sliding windows for images ``image_height`` pixels high: the 640x480 defaults with the
+    window heights scaled by ``image_height / 480`` (so the count stays ~10k per image)."""
+    k = image_height / 480.0
+    heights = geometric_heights(cfg.proposal_min_height * k, cfg.proposal_max_height * k,
+                                cfg.proposal_height_step)
+    return SlidingWindowProposals(heights=heights)
+
+
+def _step_seed(seed: int, step: int, rank: int) -> int:
+    return int(np.random.SeedSequence([seed, step, rank]).generate_state(1, np.uint64)[0] >> 1)
+
+
+def training_step(
+    model: nn.Module,
+    batch: Batch,
+    proposals: SlidingWindowProposals,
+    sampler: RegionSampler,
+    generator: torch.Generator,
+    device: torch.device,
+) -> tuple[FastRCNNLoss, int, int]:
+    """Forward one batch and return (loss, foreground regions, regions); no backward.
+
+    Per image, the sliding windows of its (unpadded) size plus its labelled people are labelled
+    and sampled by ``sampler``; ignored people are passed as ignored boxes (neither foreground
+    nor background). ``model`` may be DDP-wrapped.
+    """
+    regions: list[Tensor] = []
+    labels: list[Tensor] = []
+    targets: list[Tensor] = []
+    for boxes, ignore, size in zip(batch.boxes, batch.ignore, batch.sizes, strict=True):
+        s = sampler(proposals(size), boxes[~ignore], boxes[ignore], generator=generator)
+        regions.append(s.boxes.to(device))
+        labels.append(s.labels)
+        targets.append(s.regression_targets)
+    out = model(batch.images.to(device, non_blocking=True), regions)
+    all_labels = torch.cat(labels).to(device)
+    loss = fast_rcnn_loss(out.class_logits, out.box_deltas, all_labels,
+                          torch.cat(targets).to(device))
+    return loss, int((all_labels > 0).sum()), int(all_labels.numel())
+
+
+@torch.no_grad()
+def detect_dataset(
+    model: FastRCNNExpert,
+    dataset: DetectionDataset,
+    proposals: SlidingWindowProposals,
+    device: torch.device,
+    max_images: int | None = None,
+    progress: bool = False,
+) -> list[ImageResult]:
+    """Detections (after NMS 0.3, at most 100) and ground truth of every frame of ``dataset``
+    (or of ``max_images`` evenly spaced ones), in the dataset's (possibly resized) pixels."""
+    n = len(dataset) if max_images is None else min(len(dataset), max_images)
+    # Evenly spaced frames when capped, so every part of the sequence is represented.
+    indices = np.linspace(0, len(dataset) - 1, n).round().astype(int) if n else []
+    results: list[ImageResult] = []
+    for i in tqdm(indices, desc="evaluate", disable=not progress, leave=False):
+        s = dataset[int(i)]
+        props = proposals(s.size).to(device)
+        det = model.detect(s.image[None].to(device), [props], image_sizes=[s.size])[0]
+        results.append(ImageResult(
+            det_boxes=det.boxes.cpu().numpy(), det_scores=det.scores.cpu().numpy(),
+            gt_boxes=s.boxes.numpy(), gt_ignore=s.ignore.numpy(), condition=s.condition,
+            gt_distances=s.distances.numpy(),
+        ))
+    return results
+
+
+def evaluate_expert(
+    model: FastRCNNExpert,
+    dataset: DetectionDataset,
+    proposals: SlidingWindowProposals,
+    device: torch.device,
+    iou_threshold: float = 0.6,
+    max_images: int | None = None,
+    progress: bool = False,
+) -> dict[str, APResult]:
+    """Simple AP at ``iou_threshold`` on ``dataset`` overall, per condition and for far people
+    outdoors (`adafuse.engine.simple_eval.evaluate_by_condition`)."""
+    results = detect_dataset(model, dataset, proposals, device, max_images, progress)
+    return dict(evaluate_by_condition(results, iou_threshold,
+                                      conditions=dataset_conditions(dataset)))
+
+
+def dataset_conditions(dataset: DetectionDataset) -> list[str]:
+    """Condition labels present in ``dataset`` in a fixed order."""
+    present = {str(im.get("conditions", {}).get("label")) for im in dataset.images}
+    order = ["bright_indoor", "dark_indoor", "outdoor", "motion_blur"]
+    return [c for c in order if c in present] + sorted(present - set(order))
+
+
+def format_ap_table(results: dict[str, APResult]) -> str:
+    """One line per subset: AP, recall and counts."""
+    lines = []
+    for key, r in results.items():
+        ap = "  n/a" if math.isnan(r.ap) else f"{100 * r.ap:5.1f}"
+        rec = "  n/a" if math.isnan(r.recall) else f"{100 * r.recall:5.1f}"
+        lines.append(f"  {key:15s} AP {ap}  recall {rec}  ({r.num_gt} people, "
+                     f"{r.num_images} frames)")
+    return "\n".join(lines)
+
+
+@dataclass
+class TrainResult:
+    """What `train_expert` returns (on every rank)."""
+
+    step: int
+    weights_digest: str  # sha256 of the final weights (equal on all ranks under DDP)
+    val_history: list[tuple[int, float]] = field(default_factory=list)
+    test: dict[str, APResult] | None = None
+    loss_history: list[tuple[int, float]] = field(default_factory=list)
+    images_per_second: float = 0.0
+
+
+class _StepBatches:
+    """Index batches for steps ``start, start + 1, ...`` (infinite): step s takes batch
+    ``s mod steps_per_epoch`` of epoch ``s // steps_per_epoch``'s DistributedSampler order."""
+
+    def __init__(self, sampler: DistributedSampler, batch_size: int, start: int) -> None:
+        self.sampler = sampler
+        self.batch_size = batch_size
+        self.start = start
+        self.steps_per_epoch = len(sampler) // batch_size
+
+    def __iter__(self) -> Iterator[list[int]]:
+        epoch, offset = divmod(self.start, self.steps_per_epoch)
+        while True:
+            self.sampler.set_epoch(epoch)
+            order = list(self.sampler)
+            for b in range(offset, self.steps_per_epoch):
+                yield order[b * self.batch_size : (b + 1) * self.batch_size]
+            epoch, offset = epoch + 1, 0
+
+
+def _setup_distributed(device: torch.device) -> tuple[int, int, bool]:
+    """(rank, world size, whether this call created the process group)."""
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size(), False
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1:
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+        return dist.get_rank(), dist.get_world_size(), True
+    return 0, 1, False
+
+
+def _param_groups(model: FastRCNNExpert, cfg: TrainExpertConfig) -> list[dict[str, Any]]:
+    """SGD groups: the backbone's first conv (lr x ``first_conv_lr_mult``, see
+    ARCH_SOLVER_DEFAULTS), other weights (lr), other biases (2 lr, Fast R-CNN's ``lr_mult: 2``).
+    The same weight decay everywhere (the prototxts leave ``decay_mult`` at 1)."""
+    first = next(m for m in model.backbone.modules() if isinstance(m, nn.Conv2d))
+    first_ids = {id(p) for p in first.parameters()}
+    named = list(model.named_parameters())
+    groups = [
+        {"params": list(first.parameters()), "lr": cfg.lr * cfg.first_conv_lr_mult},
+        {"params": [p for n, p in named if id(p) not in first_ids and not n.endswith("bias")],
+         "lr": cfg.lr},
+        {"params": [p for n, p in named if id(p) not in first_ids and n.endswith("bias")],
+         "lr": 2 * cfg.lr},
+    ]
+    for g in groups:
+        g["weight_decay"] = cfg.weight_decay
+    return groups
+
+
+class _Log:
+    """CSV (and TensorBoard, if installed) log on rank 0."""
+
+    FIELDS = ["step", "epoch", "lr", "loss", "cls_loss", "box_loss", "fg_fraction",
+              "images_per_s", "val_ap"]
+
+    def __init__(self, run_dir: Path, start: int, enabled: bool) -> None:
+        self.enabled = enabled
+        self.path = run_dir / "log.csv"
+        self.tb = None
+        if not enabled:
+            return
+        rows: list[dict[str, str]] = []
+        if start > 0 and self.path.is_file():
+            # Rows past the checkpoint were written by the interrupted run and are redone now.
+            with open(self.path, newline="") as fh:
+                rows = [r for r in csv.DictReader(fh) if int(r["step"]) <= start]
+        with open(self.path, "w", newline="") as fh:
+            w = csv.DictWriter(fh, self.FIELDS)
+            w.writeheader()
+            w.writerows(rows)
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except Exception:  # tensorboard not installed: the CSV is the log
+            SummaryWriter = None  # noqa: N806
+        if SummaryWriter is not None:
+            self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=start + 1)
+
+    def write(self, row: dict[str, Any]) -> None:
+        if not self.enabled:
+            return
+        with open(self.path, "a", newline="") as fh:
+            csv.DictWriter(fh, self.FIELDS).writerow({k: row.get(k, "") for k in self.FIELDS})
+        if self.tb is not None:
+            for k, v in row.items():
+                if k != "step" and isinstance(v, float) and not math.isnan(v):
+                    self.tb.add_scalar(k, v, row["step"])
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+def _check_resume(saved: dict[str, Any], cfg: TrainExpertConfig, path: Path) -> None:
+    current = cfg.to_dict()
+    diff = [k for k in current if k not in _RESUMABLE_KEYS and saved.get(k) != current[k]]
+    if diff:
+        details = ", ".join(f"{k}: {saved.get(k)!r} -> {current[k]!r}" for k in diff)
+        raise AdafuseError(f"{path}: cannot --resume with different settings ({details})")
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
+def train_expert(cfg: TrainExpertConfig, *, resume: bool = False) -> TrainResult:
+    """Run (or continue) stage-1 training of one expert; see the module docstring."""
+    device0 = resolve_device(cfg.device, int(os.environ.get("LOCAL_RANK", "0")))
+    rank, world, created_group = _setup_distributed(device0)
+    try:
+        return _train(cfg, resume, device0, rank, world)
+    finally:
+        if created_group:
+            dist.destroy_process_group()
+
+
+def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int,
+           world: int) -> TrainResult:
+    run_dir = Path(cfg.out)
+    main = rank == 0
+    ckpt_path = run_dir / CHECKPOINT_NAME
+    if resume and not ckpt_path.is_file():
+        raise AdafuseError(f"{ckpt_path}: no checkpoint to --resume from")
+    if not resume and ckpt_path.is_file():
+        raise AdafuseError(
+            f"{run_dir}: already holds a checkpoint; pass --resume to continue it or choose "
+            "another --out"
+        )
+    data = load_dataset_index(Path(cfg.data))
+    flow = FlowSettings(method=cfg.flow_method)
+    train_ds = DetectionDataset(root=cfg.data, split="train", modality=cfg.modality,
+                                scale=cfg.scale, flow=flow, annotations=data)
+    val_ds = DetectionDataset(root=cfg.data, split="val", modality=cfg.modality,
+                              scale=cfg.scale, flow=flow, annotations=data)
+    test_ds = (DetectionDataset(root=cfg.data, split="test", modality=cfg.modality,
+                                scale=cfg.scale, flow=flow, annotations=data)
+               if cfg.test_eval else None)
+    resolved = {**cfg.to_dict(), "flow_method_resolved": train_ds.flow_settings.method,
+                "world_size": world, "device_resolved": str(device),
+                "torch": torch.__version__, "python": platform.python_version()}
+
+    # Same initial weights on every rank (DDP also broadcasts rank 0's at wrap time).
+    torch.manual_seed(cfg.seed)
+    model = build_expert(cfg.arch, in_channels=train_ds.channels).to(device)
+    optimizer = torch.optim.SGD(_param_groups(model, cfg), lr=cfg.lr, momentum=cfg.momentum)
+    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.lr_step,
+                                                gamma=cfg.lr_gamma)
+    start = 0
+    if resume:
+        ckpt = load_checkpoint(ckpt_path)
+        _check_resume(ckpt.config, cfg, ckpt_path)
+        try:
+            model.load_state_dict(ckpt.model)
+            optimizer.load_state_dict(ckpt.optimizer)
+        except (RuntimeError, ValueError, KeyError) as exc:
+            raise AdafuseError(f"{ckpt_path}: does not fit this model ({exc})") from None
+        scheduler.load_state_dict(ckpt.scheduler)
+        restore_rng_state(ckpt.rng)
+        start = ckpt.step
+    if main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        _write_json(run_dir / "config.json", resolved)
+
+    sample_size = train_ds[0].size
+    proposals = build_proposals(cfg, sample_size[0])
+    region_sampler = RegionSampler(regions_per_image=cfg.regions_per_image,
+                                   fg_fraction=cfg.fg_fraction)
+    dist_sampler = DistributedSampler(train_ds, num_replicas=world, rank=rank, shuffle=True,
+                                      seed=cfg.seed, drop_last=True)
+    if len(dist_sampler) < cfg.images_per_batch:
+        raise AdafuseError(
+            f"{cfg.data}: the train split has {len(train_ds)} images, fewer than "
+            f"{cfg.images_per_batch} per batch x {world} processes"
+        )
+    batches = _StepBatches(dist_sampler, cfg.images_per_batch, start)
+    loader = DataLoader(train_ds, batch_sampler=batches, collate_fn=collate_samples,
+                        num_workers=cfg.workers, pin_memory=device.type == "cuda")
+    net: nn.Module = model
+    if world > 1:
+        net = nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None
+        )
+    log = _Log(run_dir, start, enabled=main)
+    result = TrainResult(step=start, weights_digest="")
+    bar = tqdm(total=cfg.iters, initial=start, desc=f"train {cfg.arch}/{cfg.modality}",
+               disable=not (main and cfg.progress), dynamic_ncols=True)
+    window: list[tuple[float, float, float, float]] = []
+    t_window = time.perf_counter()
+    t_start, images_done = time.perf_counter(), 0
+
+    def checkpoint(step: int) -> None:
+        if main:
+            save_checkpoint(ckpt_path, model=model.state_dict(),
+                            optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(),
+                            step=step, config=resolved)
+
+    it = iter(loader)
+    step = start
+    try:
+        while step < cfg.iters:
+            batch = next(it)
+            step_seed = _step_seed(cfg.seed, step, rank)
+            torch.manual_seed(step_seed)
+            gen = torch.Generator().manual_seed(step_seed + 1)
+            net.train()
+            loss, n_fg, n_reg = training_step(net, batch, proposals, region_sampler, gen,
+                                              device)
+            optimizer.zero_grad(set_to_none=True)
+            loss.total.backward()
+            optimizer.step()
+            scheduler.step()
+            step += 1
+            images_done += len(batch)
+            window.append((float(loss.total.detach()), float(loss.classification.detach()),
+                           float(loss.box_regression.detach()), n_fg / max(n_reg, 1)))
+            if not math.isfinite(window[-1][0]):
+                raise AdafuseError(f"training diverged at step {step} (loss {window[-1][0]}); "
+                                   "lower --lr")
+            bar.update(1)
+            if step % cfg.log_every == 0 or step == cfg.iters:
+                mean = np.mean(np.asarray(window), axis=0)
+                now = time.perf_counter()
+                ips = len(window) * cfg.images_per_batch * world / max(now - t_window, 1e-9)
+                bar.set_postfix(loss=f"{mean[0]:.3f}", cls=f"{mean[1]:.3f}", box=f"{mean[2]:.3f}")
+                result.loss_history.append((step, float(mean[0])))
+                log.write({"step": step, "epoch": step // batches.steps_per_epoch,
+                           "lr": optimizer.param_groups[1]["lr"], "loss": float(mean[0]),
+                           "cls_loss": float(mean[1]), "box_loss": float(mean[2]),
+                           "fg_fraction": float(mean[3]), "images_per_s": ips})
+                window, t_window = [], now
+            validate = cfg.val_every > 0 and step % cfg.val_every == 0
+            if main and (validate or step == cfg.iters):
+                res = evaluate_expert(model, val_ds, proposals, device,
+                                      max_images=cfg.max_eval_images)
+                result.val_history.append((step, res["all"].ap))
+                log.write({"step": step, "val_ap": res["all"].ap})
+                bar.write(f"step {step}: val AP@0.6 {100 * res['all'].ap:.1f}")
+            if step % cfg.checkpoint_every == 0 or step == cfg.iters:
+                checkpoint(step)
+    finally:
+        bar.close()
+        log.close()
+        del it
+    elapsed = time.perf_counter() - t_start
+    result.images_per_second = images_done * world / elapsed if elapsed > 0 else 0.0
+    result.step = step
+    result.weights_digest = tensor_digest(model.state_dict())
+    if world > 1:
+        digests: list[Any] = [None] * world
+        dist.all_gather_object(digests, result.weights_digest)
+        if len(set(digests)) != 1:
+            raise RuntimeError(f"DDP ranks ended with different weights: {digests}")
+    if main:
+        save_weights(run_dir / "model.safetensors", model.state_dict(), resolved)
+        if test_ds is not None:
+            dets = detect_dataset(model, test_ds, proposals, device, cfg.max_eval_images)
+            report: dict[str, Any] = {"step": step}
+            # IoU 0.6 is the paper's criterion; 0.4 is reported for comparison with older work.
+            for iou in (0.6, 0.4):
+                res = dict(evaluate_by_condition(dets, iou,
+                                                 conditions=dataset_conditions(test_ds)))
+                report[f"iou_{iou}"] = {k: v.as_dict() for k, v in res.items()}
+                if iou == 0.6:
+                    result.test = res
+            _write_json(run_dir / "test_eval.json", report)
+        _write_json(run_dir / "summary.json", {
+            "step": step, "weights_sha256": result.weights_digest, "world_size": world,
+            "images_per_second": result.images_per_second,
+            "val_history": result.val_history,
+        })
+    return result
+
+
+def config_from_run(run_dir: str | Path, **overrides: Any) -> TrainExpertConfig:
+    """The config saved in ``run_dir/config.json`` (e.g. to resume), with ``overrides``."""
+    path = Path(run_dir) / "config.json"
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise AdafuseError(f"{path}: cannot read the run config ({exc})") from None
+    known = {f for f in TrainExpertConfig.__dataclass_fields__}
+    cfg = TrainExpertConfig(**{k: v for k, v in saved.items() if k in known})
+    return replace(cfg, **overrides)
+

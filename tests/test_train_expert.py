@@ -1,0 +1,205 @@
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
+
+from adafuse.cli import main as cli_main
+from adafuse.core.errors import AdafuseError
+from adafuse.data.loader import DetectionDataset, collate_samples
+from adafuse.engine.checkpoint import load_checkpoint, load_weights, save_checkpoint
+from adafuse.engine.simple_eval import ImageResult, average_precision, evaluate_by_condition
+from adafuse.engine.train_expert import (
+    build_proposals,
+    build_train_config,
+    train_expert,
+    training_step,
+)
+from adafuse.models import build_expert
+from adafuse.ops import RegionSampler
+
+torch.set_num_threads(2)
+
+
+def _cfg(data, out, **kw):
+    settings = dict(data=str(data), modality="rgb", arch="cifarnet", out=str(out), iters=4,
+                    val_every=0, checkpoint_every=2, log_every=2, workers=0, test_eval=False,
+                    progress=False)
+    settings.update(kw)
+    return build_train_config(**settings)
+
+
+def test_an_image_without_people_gives_zero_box_loss(tiny_data):
+    ds = DetectionDataset(root=tiny_data, split="train", modality="rgb")
+    batch = collate_samples([ds[0], ds[1]])
+    batch.boxes = [torch.zeros((0, 4)), torch.zeros((0, 4))]
+    batch.ignore = [torch.zeros(0, dtype=torch.bool), torch.zeros(0, dtype=torch.bool)]
+    torch.manual_seed(0)
+    model = build_expert("cifarnet")
+    cfg = _cfg(tiny_data, "unused")
+    loss, n_fg, n_reg = training_step(model, batch, build_proposals(cfg, 120), RegionSampler(),
+                                      torch.Generator().manual_seed(0), torch.device("cpu"))
+    assert n_fg == 0 and n_reg == 128
+    assert loss.box_regression.item() == 0.0 and loss.classification.item() > 0
+    loss.total.backward()
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_loss_decreases_on_a_tiny_overfit(tiny_data, tmp_path):
+    cfg = _cfg(tiny_data, tmp_path / "run", iters=60, lr=0.002, log_every=10,
+               checkpoint_every=60)
+    result = train_expert(cfg)
+    losses = [loss for _, loss in result.loss_history]
+    assert len(losses) == 6
+    assert losses[-1] < 0.7 * losses[0], losses
+    rows = (tmp_path / "run" / "log.csv").read_text().splitlines()
+    assert rows[0].startswith("step,epoch,lr,loss")
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["weight_decay"] == 0.004 and config["momentum"] == 0.9
+    assert config["lr_step"] == 60000 and config["arch"] == "cifarnet"
+
+
+def test_resume_equals_uninterrupted(tiny_data, tmp_path):
+    whole = train_expert(_cfg(tiny_data, tmp_path / "a", iters=6, checkpoint_every=3))
+    part = train_expert(_cfg(tiny_data, tmp_path / "b", iters=3, checkpoint_every=3))
+    assert part.step == 3
+    rest = train_expert(_cfg(tiny_data, tmp_path / "b", iters=6, checkpoint_every=3),
+                        resume=True)
+    assert rest.step == 6
+    wa, _ = load_weights(tmp_path / "a" / "model.safetensors")
+    wb, _ = load_weights(tmp_path / "b" / "model.safetensors")
+    assert wa.keys() == wb.keys()
+    for k in wa:
+        assert torch.equal(wa[k], wb[k]), k
+    assert whole.weights_digest == rest.weights_digest
+    ca = load_checkpoint(tmp_path / "a" / "checkpoint.safetensors")
+    cb = load_checkpoint(tmp_path / "b" / "checkpoint.safetensors")
+    assert ca.step == cb.step == 6 and ca.scheduler == cb.scheduler
+    for idx, entry in ca.optimizer["state"].items():
+        assert torch.equal(entry["momentum_buffer"], cb.optimizer["state"][idx]["momentum_buffer"])
+
+
+def _ddp_worker(rank, world, init_file, cfg, out_dir):
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank,
+                            world_size=world)
+    try:
+        result = train_expert(cfg)
+        (out_dir / f"rank{rank}.txt").write_text(result.weights_digest)
+    finally:
+        dist.destroy_process_group()
+
+
+def test_ddp_two_cpu_processes_end_with_identical_weights(tiny_data, tmp_path):
+    cfg = _cfg(tiny_data, tmp_path / "run", iters=3, checkpoint_every=3, images_per_batch=1)
+    mp.spawn(_ddp_worker, args=(2, str(tmp_path / "rdv"), cfg, tmp_path), nprocs=2, join=True)
+    d0 = (tmp_path / "rank0.txt").read_text()
+    d1 = (tmp_path / "rank1.txt").read_text()
+    assert d0 == d1 and len(d0) == 64
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["world_size"] == 2 and summary["weights_sha256"] == d0
+    # The weights moved away from the initialisation, i.e. the ranks trained together.
+    torch.manual_seed(0)
+    init = build_expert("cifarnet").state_dict()
+    final, _ = load_weights(tmp_path / "run" / "model.safetensors")
+    assert not torch.equal(init["head.cls_score.weight"], final["head.cls_score.weight"])
+
+
+def test_clear_errors(tiny_data, tmp_path):
+    with pytest.raises(AdafuseError, match="unknown --arch 'vgg16'.*cifarnet, googlenet-xxs"):
+        _cfg(tiny_data, tmp_path / "r", arch="vgg16")
+    with pytest.raises(AdafuseError, match="unknown modality 'thermal'"):
+        _cfg(tiny_data, tmp_path / "r", modality="thermal")
+    root = tmp_path / "rgb_only"
+    shutil.copytree(tiny_data, root)
+    shutil.rmtree(root / "depth")
+    with pytest.raises(AdafuseError, match="missing 'depth' file"):
+        train_expert(_cfg(root, tmp_path / "r", modality="depth"))
+    with pytest.raises(AdafuseError, match="no checkpoint to --resume"):
+        train_expert(_cfg(tiny_data, tmp_path / "fresh"), resume=True)
+
+
+def test_corrupt_checkpoint_names_the_file(tiny_data, tmp_path):
+    model = build_expert("cifarnet")
+    opt = torch.optim.SGD(model.parameters(), lr=0.1, momentum=0.9)
+    sched = torch.optim.lr_scheduler.StepLR(opt, 10)
+    path = tmp_path / "ck.safetensors"
+    save_checkpoint(path, model=model.state_dict(), optimizer=opt.state_dict(),
+                    scheduler=sched.state_dict(), step=7, config={"a": 1})
+    assert load_checkpoint(path).step == 7
+    data = bytearray(path.read_bytes())
+    (tmp_path / "truncated.safetensors").write_bytes(bytes(data[: len(data) // 2]))
+    with pytest.raises(AdafuseError, match="truncated.safetensors: corrupt"):
+        load_checkpoint(tmp_path / "truncated.safetensors")
+    data[-5] ^= 0xFF
+    (tmp_path / "flipped.safetensors").write_bytes(bytes(data))
+    with pytest.raises(AdafuseError, match="flipped.safetensors: corrupt checkpoint"):
+        load_checkpoint(tmp_path / "flipped.safetensors")
+    (tmp_path / "junk.safetensors").write_text("not a checkpoint")
+    with pytest.raises(AdafuseError, match="junk.safetensors"):
+        load_checkpoint(tmp_path / "junk.safetensors")
+    # Through the training entry point: a corrupt checkpoint in RUN_DIR with --resume.
+    run = tmp_path / "run"
+    run.mkdir()
+    shutil.copy(tmp_path / "truncated.safetensors", run / "checkpoint.safetensors")
+    with pytest.raises(AdafuseError, match="checkpoint.safetensors: corrupt"):
+        train_expert(_cfg(tiny_data, run), resume=True)
+
+
+def test_cli_prints_one_line_errors(tiny_data, tmp_path, capsys):
+    rc = cli_main(["train-expert", "--data", str(tmp_path / "missing"), "--modality", "rgb",
+                   "--arch", "cifarnet", "--out", str(tmp_path / "r"), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "no such dataset folder" in err[0]
+
+
+def test_cli_help_lists_the_options(capsys):
+    with pytest.raises(SystemExit):
+        cli_main(["train-expert", "--help"])
+    out = capsys.readouterr().out
+    for opt in ("--data", "--modality", "--arch", "--out", "--iters", "--lr", "--seed",
+                "--resume", "--device", "--scale", "--val-every"):
+        assert opt in out
+
+
+def _im(det, scores, gt, ignore, cond="x", dist=None):
+    return ImageResult(np.asarray(det, float).reshape(-1, 4), np.asarray(scores, float),
+                       np.asarray(gt, float).reshape(-1, 4), np.asarray(ignore, bool), cond,
+                       None if dist is None else np.asarray(dist, float))
+
+
+def test_simple_ap_matching_rules():
+    gt = [[0, 0, 10, 20], [30, 0, 40, 20]]
+    perfect = _im(gt, [0.9, 0.8], gt, [False, False])
+    assert average_precision([perfect]).ap == pytest.approx(1.0)
+    # A duplicate detection of a matched person is a false positive (after both TPs: AP 1).
+    dup = _im(gt + [[0, 0, 10, 20]], [0.9, 0.8, 0.7], gt, [False, False])
+    r = average_precision([dup])
+    assert (r.true_positives, r.false_positives, r.ap) == (2, 1, pytest.approx(1.0))
+    # A detection of an ignored person is neither TP nor FP.
+    ign = _im(gt, [0.9, 0.95], gt, [False, True])
+    r = average_precision([ign])
+    assert (r.num_gt, r.true_positives, r.false_positives) == (1, 1, 0)
+    assert r.ap == pytest.approx(1.0)
+    # IoU below 0.6 -> false positive; AP 0.5 for one of two found, ranked first.
+    half = _im([[0, 0, 10, 20], [30, 0, 40, 11]], [0.9, 0.8], gt, [False, False])
+    r = average_precision([half])
+    assert (r.true_positives, r.false_positives) == (1, 1) and r.ap == pytest.approx(0.5)
+    # FP ranked above the TP: precision 0.5 at recall 0.5.
+    r = average_precision([_im([[30, 0, 40, 11], [0, 0, 10, 20]], [0.9, 0.8], gt,
+                               [False, False])])
+    assert r.ap == pytest.approx(0.25)
+    assert np.isnan(average_precision([_im([], [], [], [])]).ap)
+
+
+def test_ap_per_condition_and_far_people():
+    a = _im([[0, 0, 10, 20]], [0.9], [[0, 0, 10, 20]], [False], "dark_indoor", [2.0])
+    b = _im([], [], [[0, 0, 10, 20], [50, 0, 55, 10]], [False, False], "outdoor", [3.0, 9.0])
+    res = evaluate_by_condition([a, b], conditions=["dark_indoor", "outdoor"])
+    assert res["dark_indoor"].ap == pytest.approx(1.0)
+    assert res["outdoor"].ap == 0.0 and res["outdoor"].num_gt == 2
+    assert res["outdoor_far"].num_gt == 1
+    assert res["all"].num_gt == 3
