@@ -80,7 +80,7 @@ def _add_train_expert_parser(sub: argparse._SubParsersAction) -> None:
         "the val split, checkpoints atomically to RUN_DIR/checkpoint.safetensors and finally "
         "prints the test split's AP at IoU 0.6, overall and per condition. Runs unchanged "
         "under torchrun --nproc_per_node=N (DistributedDataParallel).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     p.add_argument("--data", required=True, help="dataset folder holding annotations.json")
     p.add_argument("--modality", required=True, choices=list(MODALITIES),
@@ -149,6 +149,16 @@ def _non_negative_int(text: str) -> int:
     return value
 
 
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Show each option's default, except where it means nothing (None, off) or the help
+    text already says it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None or action.default is False or "default" in (action.help or ""):
+            return action.help
+        return super()._get_help_string(action)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from adafuse.data.synth.sequences import PRESETS
 
@@ -168,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
         "blur), rendered with physically motivated camera and depth sensor models. Writes PNG "
         "frames, a COCO annotations.json and a contact sheet. The same seed gives "
         "byte-identical output.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=_HelpFormatter,
     )
     synth.add_argument("--out", required=True, help="output folder (must be empty or absent)")
     presets = ", ".join(f"{k} ({sum(p.frames)} frames, {p.width}x{p.height})"
