@@ -13,7 +13,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-__all__ = ["GATES", "CifarNetGate", "GoogLeNetGate", "build_gate", "concat_features"]
+__all__ = ["GATES", "CifarNetGate", "GoogLeNetGate", "build_gate", "concat_features",
+           "region_mlp"]
 
 
 def concat_features(features: Sequence[Tensor], present: Tensor | None = None) -> Tensor:
@@ -26,6 +27,13 @@ def concat_features(features: Sequence[Tensor], present: Tensor | None = None) -
         return torch.cat(list(features), dim=1)
     blocks = [f if bool(p) else torch.zeros_like(f) for f, p in zip(features, present, strict=True)]
     return torch.cat(blocks, dim=1)
+
+
+def region_mlp(in_features: int, hidden: int, out_features: int) -> nn.Sequential:
+    """flatten -> FC ``hidden`` + ReLU -> FC ``out_features``: the paper's two-layer head on
+    flattened region maps, shared by the CifarNet gate and late fusion."""
+    return nn.Sequential(nn.Flatten(), nn.Linear(in_features, hidden), nn.ReLU(inplace=True),
+                         nn.Linear(hidden, out_features))
 
 
 class CifarNetGate(nn.Module):
@@ -44,12 +52,8 @@ class CifarNetGate(nn.Module):
         if num_experts < 2:
             raise ValueError(f"a gate needs at least 2 experts, got {num_experts}")
         self.num_experts = num_experts
-        self.layers = nn.Sequential(
-            nn.Flatten(),
-            nn.Linear(num_experts * feature_channels * pool_size * pool_size, hidden),
-            nn.ReLU(inplace=True),
-            nn.Linear(hidden, num_experts),
-        )
+        self.layers = region_mlp(num_experts * feature_channels * pool_size**2, hidden,
+                                 num_experts)
 
     def forward(self, features: Sequence[Tensor], present: Tensor | None = None) -> Tensor:
         """M tensors (R, C, P, P) -> (R, M) gate logits."""

@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 from torch import Tensor, nn
 
-from .gating import concat_features
+from .gating import concat_features, region_mlp
 
 
 class LateFusionHead(nn.Module):
@@ -20,12 +20,8 @@ class LateFusionHead(nn.Module):
                  hidden: int = 64, num_classes: int = 2) -> None:
         super().__init__()
         self.num_experts = num_experts
-        self.layers = nn.Sequential(
-            nn.Flatten(),
-            nn.Linear(num_experts * feature_channels * pool_size * pool_size, hidden),
-            nn.ReLU(inplace=True),
-            nn.Linear(hidden, num_classes),
-        )
+        self.layers = region_mlp(num_experts * feature_channels * pool_size**2, hidden,
+                                 num_classes)
 
     def forward(self, features: Sequence[Tensor], present: Tensor | None = None) -> Tensor:
         """M tensors (R, C, P, P) -> (R, num_classes) logits."""
