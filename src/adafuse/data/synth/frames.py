@@ -90,8 +90,9 @@ def generate_frames(spec: SequenceSpec, n_frames: int, frame_step: int,
     exposure = ExposureState()
     blur_threshold = policy.blur_frac * intrinsics.width
     for i in range(n_frames):
-        # Run auto-exposure on the skipped 30 Hz frames too? No: the camera adapts to the frames
-        # it sees; between kept frames of a sparse preset the scene changes little in light.
+        # Auto-exposure adapts once per kept frame, not per 30 Hz frame: a sparse preset's
+        # camera therefore adapts in fewer, larger steps (rendering the skipped frames only to
+        # meter them would cost as much as keeping them).
         step = i * frame_step
         state = traj.state(step)
         time = step / FPS
