@@ -1,0 +1,47 @@
+"""The ``adafuse`` command line: the only place that parses arguments.
+
+Each subcommand is one module of this package with ``add_parser(sub)`` (its arguments) and
+``run(args) -> int`` (set as the parser's ``func``); `COMMANDS` lists them in help order.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from adafuse import __version__
+from adafuse.core.errors import AdafuseError
+
+from . import synth, train_expert
+
+COMMANDS = (synth, train_expert)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="adafuse",
+        description="Adaptive multimodal fusion for people detection: a mixture of deep "
+        "experts (RGB, depth, optical flow) with a learned per-region gate.",
+    )
+    parser.add_argument("--version", action="version", version=f"adafuse {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for command in COMMANDS:
+        command.add_parser(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except AdafuseError as exc:
+        print(f"adafuse {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"adafuse {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

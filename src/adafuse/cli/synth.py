@@ -1,0 +1,66 @@
+"""``adafuse synth``: generate InOutDoor-Sim."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from .common import HelpFormatter, non_negative_int, positive_int
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    from adafuse.data.synth.sequences import PRESETS
+
+    synth = sub.add_parser(
+        "synth",
+        help="generate InOutDoor-Sim, the synthetic changing-conditions RGB-D people dataset",
+        description="Generate InOutDoor-Sim: four RGB-D sequences from a robot driving from "
+        "bright and dark corridors into a street at midday or dusk, with shaking (motion "
+        "blur), rendered with physically motivated camera and depth sensor models. Writes PNG "
+        "frames, a COCO annotations.json and a contact sheet. The same seed gives "
+        "byte-identical output.",
+        formatter_class=HelpFormatter,
+    )
+    synth.add_argument("--out", required=True, help="output folder (must be empty or absent)")
+    presets = ", ".join(f"{k} ({sum(p.frames)} frames, {p.width}x{p.height})"
+                        for k, p in PRESETS.items())
+    synth.add_argument("--preset", default="default", choices=list(PRESETS), metavar="PRESET",
+                       help=f"dataset size: {presets}")
+    synth.add_argument("--seed", type=non_negative_int, default=0, help="random seed")
+    synth.add_argument("--frames", type=positive_int, default=None,
+                       help="total frames, split over the four sequences like the preset")
+    synth.add_argument("--size", default=None, metavar="WxH",
+                       help="image size, e.g. 320x240 (default: the preset's)")
+    synth.add_argument("--workers", type=positive_int, default=None,
+                       help="processes rendering sequences in parallel (default: CPU count)")
+    synth.add_argument("--overwrite", action="store_true",
+                       help="replace an existing InOutDoor-Sim dataset in --out")
+    synth.add_argument("--no-contact-sheet", action="store_true",
+                       help="skip writing contact_sheet.png")
+    synth.add_argument("--quiet", action="store_true", help="no progress bar")
+    synth.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from adafuse.data.synth.dataset import (
+        SynthConfig,
+        generate_dataset,
+        load_annotations,
+        parse_size,
+        summarize,
+    )
+
+    size = parse_size(args.size) if args.size else None
+    cfg = SynthConfig.resolve(preset=args.preset, seed=args.seed, frames=args.frames, size=size)
+    start = time.perf_counter()
+    ann = generate_dataset(args.out, cfg, overwrite=args.overwrite, workers=args.workers,
+                           progress=not args.quiet, contact_sheet=not args.no_contact_sheet)
+    elapsed = time.perf_counter() - start
+    n = sum(cfg.frames)
+    print(f"wrote {n} frames ({cfg.width}x{cfg.height}) to {args.out} in {elapsed:.1f} s "
+          f"({n / elapsed:.1f} frames/s)")
+    print(summarize(load_annotations(ann)))
+    if not args.no_contact_sheet:
+        print(f"contact sheet: {Path(args.out) / 'contact_sheet.png'}")
+    return 0

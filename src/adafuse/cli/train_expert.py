@@ -1,0 +1,93 @@
+"""``adafuse train-expert``: training stage 1."""
+
+from __future__ import annotations
+
+import argparse
+
+from .common import HelpFormatter, non_negative_int, positive_float, positive_int
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    from adafuse.data.flow import FLOW_METHODS
+    from adafuse.data.modalities import MODALITIES
+    from adafuse.engine.train_expert import ARCH_SOLVER_DEFAULTS
+
+    p = sub.add_parser(
+        "train-expert",
+        help="training stage 1: train one Fast R-CNN expert (CifarNet or GoogLeNet-xxs) on "
+        "one modality",
+        description="Train one expert alone on the train split: SGD with momentum, the "
+        "release's learning rate, weight decay and step schedule, dense sliding-window "
+        "proposals, 2 images and 128 regions per batch. Logs to RUN_DIR/log.csv, validates on "
+        "the val split, checkpoints atomically to RUN_DIR/checkpoint.safetensors and finally "
+        "prints the test split's AP at IoU 0.6, overall and per condition. Runs unchanged "
+        "under torchrun --nproc_per_node=N (DistributedDataParallel).",
+        formatter_class=HelpFormatter,
+    )
+    p.add_argument("--data", required=True, help="dataset folder holding annotations.json")
+    p.add_argument("--modality", required=True, choices=list(MODALITIES),
+                   help="input modality")
+    arch_help = "; ".join(f"{a}: weight decay {d['weight_decay']}, lr x{d['lr_gamma']} every "
+                          f"{int(d['lr_step'])} steps" for a, d in ARCH_SOLVER_DEFAULTS.items())
+    p.add_argument("--arch", required=True, choices=list(ARCH_SOLVER_DEFAULTS),
+                   help=f"expert architecture ({arch_help})")
+    p.add_argument("--out", required=True, metavar="RUN_DIR", help="output folder of the run")
+    p.add_argument("--iters", type=positive_int, default=2000, help="training steps")
+    p.add_argument("--lr", type=positive_float, default=0.001, help="base learning rate")
+    p.add_argument("--momentum", type=float, default=0.9, help="SGD momentum")
+    p.add_argument("--weight-decay", type=float, default=None,
+                   help="weight decay (default: the architecture's)")
+    p.add_argument("--lr-step", type=positive_int, default=None,
+                   help="steps between learning-rate drops (default: the architecture's)")
+    p.add_argument("--lr-gamma", type=positive_float, default=None,
+                   help="learning-rate factor at each drop (default: the architecture's)")
+    p.add_argument("--first-conv-lr-mult", type=positive_float, default=None,
+                   help="learning-rate factor of the first conv layer (default: CifarNet "
+                   "1/64^2, undoing its input-scaled init; GoogLeNet-xxs 1)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from RUN_DIR/checkpoint.safetensors (same settings; --iters "
+                   "may grow)")
+    p.add_argument("--device", default="auto",
+                   help="auto (CUDA if available, else CPU), cpu, cuda or cuda:N")
+    p.add_argument("--scale", type=positive_float, default=1.0,
+                   help="resize factor for all images (e.g. 0.5 for faster CPU training)")
+    p.add_argument("--val-every", type=non_negative_int, default=500,
+                   help="steps between validation AP evaluations (0: only at the end)")
+    p.add_argument("--checkpoint-every", type=positive_int, default=500,
+                   help="steps between checkpoints (one is always written at the end)")
+    p.add_argument("--log-every", type=positive_int, default=20,
+                   help="steps averaged per log.csv row")
+    p.add_argument("--workers", type=non_negative_int, default=1,
+                   help="data-loading worker processes (0: load in the training process)")
+    p.add_argument("--flow-method", default="auto", choices=list(FLOW_METHODS),
+                   help="optical flow for --modality flow (auto: Brox with OpenCV CUDA, else "
+                   "DIS)")
+    p.add_argument("--max-eval-images", type=positive_int, default=None,
+                   help="evaluate on at most this many evenly spaced frames (default: all)")
+    p.add_argument("--no-test-eval", action="store_true",
+                   help="skip the test-split evaluation at the end")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+
+def run(args: argparse.Namespace) -> int:
+    from adafuse.engine.train_expert import build_train_config, format_ap_table, train_expert
+
+    cfg = build_train_config(
+        data=args.data, modality=args.modality, arch=args.arch, out=args.out, iters=args.iters,
+        lr=args.lr, momentum=args.momentum, weight_decay=args.weight_decay,
+        lr_step=args.lr_step, lr_gamma=args.lr_gamma, first_conv_lr_mult=args.first_conv_lr_mult,
+        seed=args.seed, device=args.device, scale=args.scale, val_every=args.val_every,
+        checkpoint_every=args.checkpoint_every, log_every=args.log_every, workers=args.workers,
+        flow_method=args.flow_method, test_eval=not args.no_test_eval,
+        max_eval_images=args.max_eval_images, progress=not args.quiet,
+    )
+    result = train_expert(cfg, resume=args.resume)
+    if result.test is not None:
+        print(f"test AP at IoU 0.6 after {result.step} steps ({args.arch}, {args.modality}):")
+        print(format_ap_table(result.test))
+    print(f"outputs in {args.out}: config.json, log.csv, checkpoint.safetensors, "
+          f"model.safetensors{', test_eval.json' if result.test is not None else ''}")
+    return 0
