@@ -77,8 +77,8 @@ def test_cached_proposals_are_copies():
 
 def test_default_recall_and_count_on_640x480():
     boxes = SlidingWindowProposals()((480, 640))
-    # ~10k windows for >= 0.95 recall at IoU 0.6 (see the class docstring for why not fewer).
-    assert 8_000 <= boxes.shape[0] <= 12_000
+    # ~36k windows for >= 0.95 recall at IoU 0.6 of people down to 24 px (class docstring).
+    assert 30_000 <= boxes.shape[0] <= 40_000
     assert proposal_recall(boxes, _people(1000, seed=0), iou=0.6) >= 0.95
     assert proposal_recall(boxes, _people(1000, seed=1, truncated=True), iou=0.6) >= 0.95
     assert proposal_recall(boxes, _people(1000, seed=2), iou=0.4) == 1.0

@@ -133,3 +133,50 @@ def test_degenerate_ground_truth_is_dropped():
     s = RegionSampler()(_grid_proposals(), gt, generator=torch.Generator().manual_seed(0))
     assert torch.isfinite(s.regression_targets).all()
     assert torch.isfinite(s.max_iou).all()
+
+
+def _background_grid(n: int) -> torch.Tensor:
+    """n disjoint 10x10 windows far from any person, x1 = 20 * i."""
+    x = 20.0 * torch.arange(n, dtype=torch.float32)
+    return torch.stack((x, torch.full_like(x, 500.0), x + 10, torch.full_like(x, 510.0)), 1)
+
+
+def test_hard_negatives_are_the_top_scored_of_the_pool():
+    windows = _background_grid(200)
+    sampler = RegionSampler(regions_per_image=40, fg_fraction=0.0, add_gt_boxes=False,
+                            hard_negative_fraction=0.5, hard_negative_pool=200)
+    # Score = x1: with the whole background as the pool the 20 hard ones are the 20 right-most.
+    s = sampler(windows, torch.zeros(0, 4), score_fn=lambda b: b[:, 0],
+                generator=torch.Generator().manual_seed(0))
+    assert len(s) == 40 and (s.labels == 0).all()
+    x1 = s.boxes[:, 0]
+    assert torch.equal(x1[:20].sort().values, 20.0 * torch.arange(180, 200, dtype=torch.float32))
+    # The other 20 are uniform over the rest: no duplicates, none of the hard ones.
+    assert x1[20:].unique().numel() == 20 and (x1[20:] < 20.0 * 180).all()
+
+
+def test_hard_negatives_only_come_from_the_random_pool():
+    windows = _background_grid(200)
+    sampler = RegionSampler(regions_per_image=8, fg_fraction=0.0, add_gt_boxes=False,
+                            hard_negative_fraction=1.0, hard_negative_pool=16)
+    seen = []
+
+    def score(b: torch.Tensor) -> torch.Tensor:
+        seen.append(b.clone())
+        return b[:, 0]
+
+    s = sampler(windows, torch.zeros(0, 4), score_fn=score,
+                generator=torch.Generator().manual_seed(3))
+    assert seen[0].shape == (16, 4)
+    top8 = seen[0][:, 0].sort(descending=True).values[:8]
+    assert torch.equal(s.boxes[:, 0].sort(descending=True).values, top8)
+
+
+def test_no_score_fn_means_uniform_background():
+    windows = _background_grid(50)
+    sampler = RegionSampler(regions_per_image=10, fg_fraction=0.0, add_gt_boxes=False,
+                            hard_negative_fraction=0.5)
+    a = sampler(windows, torch.zeros(0, 4), generator=torch.Generator().manual_seed(1))
+    b = RegionSampler(regions_per_image=10, fg_fraction=0.0, add_gt_boxes=False)(
+        windows, torch.zeros(0, 4), generator=torch.Generator().manual_seed(1))
+    assert torch.equal(a.boxes, b.boxes)

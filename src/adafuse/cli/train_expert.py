@@ -44,6 +44,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--first-conv-lr-mult", type=positive_float, default=None,
                    help="learning-rate factor of the first conv layer (default: CifarNet "
                    "1/64^2, undoing its input-scaled init; GoogLeNet-xxs 1)")
+    p.add_argument("--hard-negative-fraction", type=float, default=0.5,
+                   help="fraction of background regions chosen as the highest-scoring of a "
+                   "random pool (0: uniform background sampling, as in the release)")
+    p.add_argument("--hard-negative-pool", type=positive_int, default=512,
+                   help="random background windows per image scored to find hard negatives")
     p.add_argument("--seed", type=non_negative_int, default=0, help="random seed")
     p.add_argument("--resume", action="store_true",
                    help="continue from RUN_DIR/checkpoint.safetensors (same settings; --iters "
@@ -81,7 +86,8 @@ def run(args: argparse.Namespace) -> int:
         lr_step=args.lr_step, lr_gamma=args.lr_gamma, first_conv_lr_mult=args.first_conv_lr_mult,
         seed=args.seed, device=args.device, scale=args.scale, val_every=args.val_every,
         checkpoint_every=args.checkpoint_every, log_every=args.log_every, workers=args.workers,
-        flow_method=args.flow_method, test_eval=not args.no_test_eval,
+        flow_method=args.flow_method, hard_negative_fraction=args.hard_negative_fraction,
+        hard_negative_pool=args.hard_negative_pool, test_eval=not args.no_test_eval,
         max_eval_images=args.max_eval_images, progress=not args.quiet,
     )
     result = train_expert(cfg, resume=args.resume)

@@ -26,13 +26,11 @@ weights), ``test_eval.json`` (test-split AP at IoU 0.6 overall and per condition
 
 from __future__ import annotations
 
-import csv
 import json
 import math
 import os
 import platform
 import time
-from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -55,10 +53,19 @@ from adafuse.engine.checkpoint import (
     save_weights,
     tensor_digest,
 )
+from adafuse.engine.common import (
+    CsvLog,
+    StepBatches,
+    resolve_device,
+    setup_distributed,
+    step_seed,
+    write_json,
+)
 from adafuse.engine.simple_eval import APResult, ImageResult, evaluate_by_condition
 from adafuse.models import ARCHITECTURES, FastRCNNExpert, build_expert, fast_rcnn_loss
 from adafuse.models.losses import FastRCNNLoss
 from adafuse.ops import RegionSampler, SlidingWindowProposals, geometric_heights
+from adafuse.ops.proposals import DEFAULT_ASPECT_RATIOS, DEFAULT_STRIDE_FRACTION
 
 __all__ = [
     "ARCH_SOLVER_DEFAULTS",
@@ -121,9 +128,17 @@ class TrainExpertConfig:
     flow_method: str = "auto"
     # Sliding windows for an image of height H: heights from proposal_min_height * H / 480 to
     # proposal_max_height * H / 480 (the defaults of adafuse.ops tuned for 640x480, scaled).
-    proposal_min_height: float = 32.0
+    proposal_min_height: float = 24.0
     proposal_max_height: float = 480.0
-    proposal_height_step: float = 1.48
+    proposal_height_step: float = 1.5
+    proposal_aspect_ratios: tuple[float, ...] = DEFAULT_ASPECT_RATIOS
+    proposal_stride_fraction: tuple[float, float] = DEFAULT_STRIDE_FRACTION
+    # Of each image's background regions, this fraction are the highest-scoring ones among
+    # hard_negative_pool random background windows (scored by the current model, no
+    # gradient); the rest are drawn uniformly. Uniform draws alone are nearly all small, easy
+    # windows, and the trained model's false positives were background at the smallest scale.
+    hard_negative_fraction: float = 0.5
+    hard_negative_pool: int = 512
     test_eval: bool = True
     max_eval_images: int | None = None
     progress: bool = True
@@ -164,24 +179,13 @@ def build_train_config(**settings: Any) -> TrainExpertConfig:
         (cfg.val_every >= 0, "--val-every must be >= 0 (0 = only at the end)"),
         (cfg.checkpoint_every >= 1, "--checkpoint-every must be >= 1"),
         (cfg.workers >= 0, "--workers must be >= 0"),
+        (0 <= cfg.hard_negative_fraction <= 1, "--hard-negative-fraction must be in [0, 1]"),
+        (cfg.hard_negative_pool >= 1, "--hard-negative-pool must be >= 1"),
     ]
     for ok, message in checks:
         if not ok:
             raise AdafuseError(message)
     return cfg
-
-
-def resolve_device(name: str, local_rank: int = 0) -> torch.device:
-    """``auto`` -> ``cuda:<local_rank>`` if CUDA is available, else ``cpu``."""
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise AdafuseError(f"--device {name}: CUDA is not available on this machine")
-        return torch.device(name if ":" in name else f"cuda:{local_rank}")
-    if name != "cpu":
-        raise AdafuseError(f"--device must be auto, cpu or cuda[:N], got {name!r}")
-    return torch.device("cpu")
 
 
 def build_proposals(cfg: TrainExpertConfig, image_height: int) -> SlidingWindowProposals:
@@ -190,11 +194,8 @@ def build_proposals(cfg: TrainExpertConfig, image_height: int) -> SlidingWindowP
     k = image_height / 480.0
     heights = geometric_heights(cfg.proposal_min_height * k, cfg.proposal_max_height * k,
                                 cfg.proposal_height_step)
-    return SlidingWindowProposals(heights=heights)
-
-
-def _step_seed(seed: int, step: int, rank: int) -> int:
-    return int(np.random.SeedSequence([seed, step, rank]).generate_state(1, np.uint64)[0] >> 1)
+    return SlidingWindowProposals(heights=heights, aspect_ratios=cfg.proposal_aspect_ratios,
+                                  stride_fraction=cfg.proposal_stride_fraction)
 
 
 def training_step(
@@ -209,17 +210,29 @@ def training_step(
 
     Per image, the sliding windows of its (unpadded) size plus its labelled people are labelled
     and sampled by ``sampler``; ignored people are passed as ignored boxes (neither foreground
-    nor background). ``model`` may be DDP-wrapped.
+    nor background). When the sampler mines hard negatives it scores candidate windows on the
+    batch's own feature map (no gradient). ``model`` may be DDP-wrapped.
     """
-    regions: list[Tensor] = []
+    expert = getattr(model, "module", model)
     labels: list[Tensor] = []
     targets: list[Tensor] = []
-    for boxes, ignore, size in zip(batch.boxes, batch.ignore, batch.sizes, strict=True):
-        s = sampler(proposals(size), boxes[~ignore], boxes[ignore], generator=generator)
-        regions.append(s.boxes.to(device))
-        labels.append(s.labels)
-        targets.append(s.regression_targets)
-    out = model(batch.images.to(device, non_blocking=True), regions)
+
+    def select_regions(feature_map: Tensor) -> list[Tensor]:
+        regions = []
+        for i, (boxes, ignore, size) in enumerate(
+            zip(batch.boxes, batch.ignore, batch.sizes, strict=True)
+        ):
+            def score(b: Tensor, i: int = i) -> Tensor:
+                return expert.score_regions(feature_map[i : i + 1], b.to(feature_map.device))
+
+            s = sampler(proposals(size), boxes[~ignore], boxes[ignore], generator=generator,
+                        score_fn=score if sampler.hard_negative_fraction > 0 else None)
+            regions.append(s.boxes.to(device))
+            labels.append(s.labels)
+            targets.append(s.regression_targets)
+        return regions
+
+    out = model(batch.images.to(device, non_blocking=True), select_regions=select_regions)
     all_labels = torch.cat(labels).to(device)
     loss = fast_rcnn_loss(out.class_logits, out.box_deltas, all_labels,
                           torch.cat(targets).to(device))
@@ -299,37 +312,6 @@ class TrainResult:
     images_per_second: float = 0.0
 
 
-class _StepBatches:
-    """Index batches for steps ``start, start + 1, ...`` (infinite): step s takes batch
-    ``s mod steps_per_epoch`` of epoch ``s // steps_per_epoch``'s DistributedSampler order."""
-
-    def __init__(self, sampler: DistributedSampler, batch_size: int, start: int) -> None:
-        self.sampler = sampler
-        self.batch_size = batch_size
-        self.start = start
-        self.steps_per_epoch = len(sampler) // batch_size
-
-    def __iter__(self) -> Iterator[list[int]]:
-        epoch, offset = divmod(self.start, self.steps_per_epoch)
-        while True:
-            self.sampler.set_epoch(epoch)
-            order = list(self.sampler)
-            for b in range(offset, self.steps_per_epoch):
-                yield order[b * self.batch_size : (b + 1) * self.batch_size]
-            epoch, offset = epoch + 1, 0
-
-
-def _setup_distributed(device: torch.device) -> tuple[int, int, bool]:
-    """(rank, world size, whether this call created the process group)."""
-    if dist.is_available() and dist.is_initialized():
-        return dist.get_rank(), dist.get_world_size(), False
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world > 1:
-        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
-        return dist.get_rank(), dist.get_world_size(), True
-    return 0, 1, False
-
-
 def _param_groups(model: FastRCNNExpert, cfg: TrainExpertConfig) -> list[dict[str, Any]]:
     """SGD groups: the backbone's first conv (lr x ``first_conv_lr_mult``, see
     ARCH_SOLVER_DEFAULTS), other weights (lr), other biases (2 lr, Fast R-CNN's ``lr_mult: 2``).
@@ -349,67 +331,22 @@ def _param_groups(model: FastRCNNExpert, cfg: TrainExpertConfig) -> list[dict[st
     return groups
 
 
-class _Log:
-    """CSV (and TensorBoard, if installed) log on rank 0."""
-
-    FIELDS = ["step", "epoch", "lr", "loss", "cls_loss", "box_loss", "fg_fraction",
-              "images_per_s", "val_ap"]
-
-    def __init__(self, run_dir: Path, start: int, enabled: bool) -> None:
-        self.enabled = enabled
-        self.path = run_dir / "log.csv"
-        self.tb = None
-        if not enabled:
-            return
-        rows: list[dict[str, str]] = []
-        if start > 0 and self.path.is_file():
-            # Rows past the checkpoint were written by the interrupted run and are redone now.
-            with open(self.path, newline="") as fh:
-                rows = [r for r in csv.DictReader(fh) if int(r["step"]) <= start]
-        with open(self.path, "w", newline="") as fh:
-            w = csv.DictWriter(fh, self.FIELDS)
-            w.writeheader()
-            w.writerows(rows)
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-        except Exception:  # tensorboard not installed: the CSV is the log
-            SummaryWriter = None  # noqa: N806
-        if SummaryWriter is not None:
-            self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=start + 1)
-
-    def write(self, row: dict[str, Any]) -> None:
-        if not self.enabled:
-            return
-        with open(self.path, "a", newline="") as fh:
-            csv.DictWriter(fh, self.FIELDS).writerow({k: row.get(k, "") for k in self.FIELDS})
-        if self.tb is not None:
-            for k, v in row.items():
-                if k != "step" and isinstance(v, float) and not math.isnan(v):
-                    self.tb.add_scalar(k, v, row["step"])
-
-    def close(self) -> None:
-        if self.tb is not None:
-            self.tb.close()
+LOG_FIELDS = ("step", "epoch", "lr", "loss", "cls_loss", "box_loss", "fg_fraction",
+              "images_per_s", "val_ap")
 
 
 def _check_resume(saved: dict[str, Any], cfg: TrainExpertConfig, path: Path) -> None:
-    current = cfg.to_dict()
+    current = json.loads(json.dumps(cfg.to_dict()))  # tuples compare as the saved lists
     diff = [k for k in current if k not in _RESUMABLE_KEYS and saved.get(k) != current[k]]
     if diff:
         details = ", ".join(f"{k}: {saved.get(k)!r} -> {current[k]!r}" for k in diff)
         raise AdafuseError(f"{path}: cannot --resume with different settings ({details})")
 
 
-def _write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
-
-
 def train_expert(cfg: TrainExpertConfig, *, resume: bool = False) -> TrainResult:
     """Run (or continue) stage-1 training of one expert; see the module docstring."""
     device0 = resolve_device(cfg.device, int(os.environ.get("LOCAL_RANK", "0")))
-    rank, world, created_group = _setup_distributed(device0)
+    rank, world, created_group = setup_distributed(device0)
     try:
         return _train(cfg, resume, device0, rank, world)
     finally:
@@ -462,12 +399,14 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
         start = ckpt.step
     if main:
         run_dir.mkdir(parents=True, exist_ok=True)
-        _write_json(run_dir / "config.json", resolved)
+        write_json(run_dir / "config.json", resolved)
 
     sample_size = train_ds[0].size
     proposals = build_proposals(cfg, sample_size[0])
     region_sampler = RegionSampler(regions_per_image=cfg.regions_per_image,
-                                   fg_fraction=cfg.fg_fraction)
+                                   fg_fraction=cfg.fg_fraction,
+                                   hard_negative_fraction=cfg.hard_negative_fraction,
+                                   hard_negative_pool=cfg.hard_negative_pool)
     dist_sampler = DistributedSampler(train_ds, num_replicas=world, rank=rank, shuffle=True,
                                       seed=cfg.seed, drop_last=True)
     if len(dist_sampler) < cfg.images_per_batch:
@@ -475,7 +414,7 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
             f"{cfg.data}: the train split has {len(train_ds)} images, fewer than "
             f"{cfg.images_per_batch} per batch x {world} processes"
         )
-    batches = _StepBatches(dist_sampler, cfg.images_per_batch, start)
+    batches = StepBatches(dist_sampler, cfg.images_per_batch, start)
     loader = DataLoader(train_ds, batch_sampler=batches, collate_fn=collate_samples,
                         num_workers=cfg.workers, pin_memory=device.type == "cuda")
     net: nn.Module = model
@@ -483,7 +422,7 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
         net = nn.parallel.DistributedDataParallel(
             model, device_ids=[device.index] if device.type == "cuda" else None
         )
-    log = _Log(run_dir, start, enabled=main)
+    log = CsvLog(run_dir, start, enabled=main, fields=LOG_FIELDS)
     result = TrainResult(step=start, weights_digest="")
     bar = tqdm(total=cfg.iters, initial=start, desc=f"train {cfg.arch}/{cfg.modality}",
                disable=not (main and cfg.progress), dynamic_ncols=True)
@@ -502,9 +441,9 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
     try:
         while step < cfg.iters:
             batch = next(it)
-            step_seed = _step_seed(cfg.seed, step, rank)
-            torch.manual_seed(step_seed)
-            gen = torch.Generator().manual_seed(step_seed + 1)
+            seed = step_seed(cfg.seed, step, rank)
+            torch.manual_seed(seed)
+            gen = torch.Generator().manual_seed(seed + 1)
             net.train()
             loss, n_fg, n_reg = training_step(net, batch, proposals, region_sampler, gen,
                                               device)
@@ -565,8 +504,8 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
                 report[f"iou_{iou}"] = {k: v.as_dict() for k, v in res.items()}
                 if iou == 0.6:
                     result.test = res
-            _write_json(run_dir / "test_eval.json", report)
-        _write_json(run_dir / "summary.json", {
+            write_json(run_dir / "test_eval.json", report)
+        write_json(run_dir / "summary.json", {
             "step": step, "weights_sha256": result.weights_digest, "world_size": world,
             "images_per_second": result.images_per_second,
             "val_history": result.val_history,

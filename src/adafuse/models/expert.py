@@ -89,18 +89,33 @@ class FastRCNNExpert(nn.Module):
         """(C, P, P) of `ExpertOutput.features` per region."""
         return self.head.feature_shape
 
-    def forward(self, images: Tensor, proposals: Sequence[Tensor]) -> ExpertOutput:
+    def forward(
+        self,
+        images: Tensor,
+        proposals: Sequence[Tensor] | None = None,
+        *,
+        select_regions: Callable[[Tensor], Sequence[Tensor]] | None = None,
+    ) -> ExpertOutput:
         """Score regions.
 
         Args:
             images: (B, C_in, H, W) float.
             proposals: B tensors (R_i, 4) of region boxes in input pixels.
+            select_regions: instead of ``proposals``, a function called with the detached
+                (B, C, H/s, W/s) feature map that returns them (training picks hard negatives
+                by scoring windows on the same features, inside one forward so that a
+                DistributedDataParallel wrapper sees a single call).
         """
+        if (proposals is None) == (select_regions is None):
+            raise ValueError("pass exactly one of proposals and select_regions")
         if images.ndim != 4 or images.shape[1] != self.in_channels:
             raise ValueError(
                 f"expected images (B, {self.in_channels}, H, W), got {tuple(images.shape)}"
             )
-        out = self.head(self.backbone(images), proposals)
+        feature_map = self.backbone(images)
+        if select_regions is not None:
+            proposals = select_regions(feature_map.detach())
+        out = self.head(feature_map, proposals)
         return ExpertOutput(
             features=out.features,
             class_logits=out.class_logits,
@@ -108,6 +123,18 @@ class FastRCNNExpert(nn.Module):
             box_deltas=out.box_deltas,
             regions_per_image=tuple(int(p.shape[0]) for p in proposals),
         )
+
+    @torch.no_grad()
+    def score_regions(self, feature_map: Tensor, boxes: Tensor) -> Tensor:
+        """Person probabilities (R,) of boxes (R, 4) on one image's (1, C, H', W') feature map,
+        with the head in eval mode (no dropout); the head's mode is restored afterwards."""
+        was_training = self.head.training
+        self.head.eval()
+        try:
+            logits = self.head(feature_map, [boxes]).class_logits
+        finally:
+            self.head.train(was_training)
+        return torch.softmax(logits, dim=1)[:, PERSON]
 
     def person_boxes(self, box_deltas: Tensor, proposals: Sequence[Tensor]) -> Tensor:
         """Regressed person boxes (R, 4) from (R, 8) deltas and the concatenated proposals."""

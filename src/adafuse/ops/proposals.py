@@ -40,11 +40,11 @@ def geometric_heights(min_height: float, max_height: float, step: float) -> tupl
     return tuple(round(min_height * ratio**k, 1) for k in range(n + 1))
 
 
-# Defaults for 640x480 images with standing people 30-480 px tall (width/height 0.3-0.5); see
-# the SlidingWindowProposals docstring for why, and tests/test_proposals.py for the measurement.
-DEFAULT_HEIGHTS: tuple[float, ...] = geometric_heights(32.0, 480.0, 1.48)
-DEFAULT_ASPECT_RATIOS: tuple[float, ...] = (0.4,)
-DEFAULT_STRIDE_FRACTION: tuple[float, float] = (0.45, 0.3)
+# Defaults for 640x480 images with people 24-480 px tall (width/height 0.25-0.55); see the
+# SlidingWindowProposals docstring for why, and tests/test_proposals.py for the measurement.
+DEFAULT_HEIGHTS: tuple[float, ...] = geometric_heights(24.0, 480.0, 1.5)
+DEFAULT_ASPECT_RATIOS: tuple[float, ...] = (0.28, 0.45)
+DEFAULT_STRIDE_FRACTION: tuple[float, float] = (0.5, 0.33)
 
 
 class SlidingWindowProposals:
@@ -65,15 +65,16 @@ class SlidingWindowProposals:
     are centred on it. After clipping, windows smaller than ``min_size`` px are dropped and
     duplicates (equal after rounding to ``dedup_precision`` px) merged.
 
-    Why the defaults (640x480, people 30-480 px tall, width/height 0.3-0.5): recall at IoU 0.6
-    is governed by the density of windows in (x/w, y/h, log w, log h); covering every such box
-    needs at least ~3.6k windows even with a perfect tiling, and the count grows as 1/h**2, so
-    the smallest scale dominates. One aspect ratio (0.4), 8 heights from 32 to 480 px (ratio
-    1.47), steps of (0.45 w, 0.3 h), staggering and overhang 0.25 give 10.3k windows and a
-    recall of ~0.97 on uniformly placed boxes 30-400 px tall (0.96-0.97 on border-truncated
-    ones); tests/test_proposals.py measures it. A second aspect ratio doubles the count for
-    less gain than a finer grid. Pass coarser settings for cheaper proposals: recall falls fast
-    below ~9k windows (e.g. ~0.93 at 9.3k with steps (0.5 w, 0.3 h)).
+    Why the defaults (640x480): the people InOutDoor-Sim labels are 24-480 px tall (a quarter
+    under 32 px, the ignore rule drops those under 5% of the image height) and narrow (width /
+    height: 5th percentile 0.25, median 0.35, 95th 0.54, incl. people cut by the border). Recall
+    at IoU 0.6 is governed by the density of windows in (x/w, y/h, log w, log h) and the count
+    grows as 1/h**2, so the smallest scale dominates. Two aspect ratios (0.28, 0.45), 9 heights
+    from 24 to 480 px (ratio 1.45), steps of (0.5 w, 0.33 h), staggering and overhang 0.25 give
+    35.8k windows and cover 94.6% of the default preset's labelled people at IoU 0.6 (100% at
+    0.5); one aspect ratio (0.4) from 32 px, as in the first version, gave 10.3k windows but only
+    76.8%. tests/test_proposals.py measures recall on random boxes. Pass coarser settings for
+    cheaper proposals (fewer heights at the bottom, one aspect ratio).
 
     Args:
         heights: window heights in pixels.

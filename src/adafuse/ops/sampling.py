@@ -5,6 +5,7 @@ Boxes are (N, 4) float ``(x1, y1, x2, y2)`` pixels. Labels: 1 = person, 0 = back
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -114,12 +115,22 @@ class RegionSampler:
     background, and if it has too few background regions too, fewer than 64 are returned (as in
     Fast R-CNN, sampling is without replacement).
 
+    Hard negatives (beyond the release): with ``hard_negative_fraction > 0`` and a ``score_fn``
+    passed to the call, that fraction of the background regions are the highest-scoring of
+    ``hard_negative_pool`` background regions drawn at random; the rest are drawn uniformly from
+    the remaining background. Dense sliding windows are mostly small (their count grows as
+    1/height**2), so uniform draws are mostly small, easy windows; the detector's false
+    positives are the rare background windows that look like people, which this shows it.
+
     Args:
         regions_per_image: regions drawn per image.
         fg_fraction: largest fraction of foreground regions (rounded to the nearest count).
         fg_iou_threshold, bg_iou_high, bg_iou_low, ignore_iou_threshold: see `label_regions`.
         add_gt_boxes: add the labelled ground-truth boxes to the proposals (training), which
             guarantees foreground regions in every image with people.
+        hard_negative_fraction: fraction of the background regions chosen by score (0: all
+            uniform, as in the release).
+        hard_negative_pool: random background regions scored to find the hard ones.
         box_coder: encodes the regression targets.
     """
 
@@ -132,6 +143,8 @@ class RegionSampler:
         bg_iou_low: float = 0.0,
         ignore_iou_threshold: float = 0.4,
         add_gt_boxes: bool = True,
+        hard_negative_fraction: float = 0.0,
+        hard_negative_pool: int = 512,
         box_coder: BoxCoder | None = None,
     ) -> None:
         if regions_per_image <= 0:
@@ -143,6 +156,12 @@ class RegionSampler:
                 "need bg_iou_low <= bg_iou_high <= fg_iou_threshold, got "
                 f"{bg_iou_low}, {bg_iou_high}, {fg_iou_threshold}"
             )
+        if not 0.0 <= hard_negative_fraction <= 1.0:
+            raise ValueError(
+                f"hard_negative_fraction must be in [0, 1], got {hard_negative_fraction}"
+            )
+        if hard_negative_pool < 1:
+            raise ValueError(f"hard_negative_pool must be positive, got {hard_negative_pool}")
         self.regions_per_image = int(regions_per_image)
         self.fg_fraction = float(fg_fraction)
         self.fg_iou_threshold = float(fg_iou_threshold)
@@ -150,6 +169,8 @@ class RegionSampler:
         self.bg_iou_low = float(bg_iou_low)
         self.ignore_iou_threshold = float(ignore_iou_threshold)
         self.add_gt_boxes = bool(add_gt_boxes)
+        self.hard_negative_fraction = float(hard_negative_fraction)
+        self.hard_negative_pool = int(hard_negative_pool)
         self.box_coder = box_coder if box_coder is not None else BoxCoder()
 
     @property
@@ -162,6 +183,7 @@ class RegionSampler:
         gt_boxes: Tensor,
         ignored_gt_boxes: Tensor | None = None,
         generator: torch.Generator | None = None,
+        score_fn: Callable[[Tensor], Tensor] | None = None,
     ) -> SampledRegions:
         """Sample regions for one image.
 
@@ -170,6 +192,8 @@ class RegionSampler:
             gt_boxes: (M, 4) labelled people, M >= 0.
             ignored_gt_boxes: (K, 4) people that must be neither foreground nor background.
             generator: source of randomness; equal generator states give equal samples.
+            score_fn: maps (K, 4) boxes to (K,) person scores (higher = more person-like) for
+                hard-negative selection; None draws all background uniformly.
         """
         boxes = proposals.to(torch.float32).reshape(-1, 4)
         gt = gt_boxes.to(torch.float32).reshape(-1, 4)
@@ -191,7 +215,15 @@ class RegionSampler:
         n_fg = min(self.max_foreground, int(fg_idx.numel()))
         n_bg = min(self.regions_per_image - n_fg, int(bg_idx.numel()))
         fg_idx = _choose(fg_idx, n_fg, generator)
-        bg_idx = _choose(bg_idx, n_bg, generator)
+        n_hard = int(round(self.hard_negative_fraction * n_bg)) if score_fn is not None else 0
+        if n_hard > 0:
+            pool = _choose(bg_idx, self.hard_negative_pool, generator)
+            scores = score_fn(boxes[pool]).detach().reshape(-1)
+            hard = pool[torch.argsort(scores.to(pool.device), descending=True)[:n_hard]]
+            rest = bg_idx[~torch.isin(bg_idx, hard)]
+            bg_idx = torch.cat((hard, _choose(rest, n_bg - hard.numel(), generator)))
+        else:
+            bg_idx = _choose(bg_idx, n_bg, generator)
         keep = torch.cat((fg_idx, bg_idx))
         out_boxes = boxes[keep]
         out_labels = labels[keep]

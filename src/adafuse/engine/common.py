@@ -1,0 +1,119 @@
+"""Pieces shared by the training loops of both stages: device and process-group setup, seeded
+step batches, the per-step seeds, the CSV/TensorBoard log, atomic JSON files."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import DistributedSampler
+
+from adafuse.core.errors import AdafuseError
+
+__all__ = ["CsvLog", "StepBatches", "resolve_device", "setup_distributed", "step_seed",
+           "write_json"]
+
+
+def resolve_device(name: str, local_rank: int = 0) -> torch.device:
+    """``auto`` -> ``cuda:<local_rank>`` if CUDA is available, else ``cpu``."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise AdafuseError(f"--device {name}: CUDA is not available on this machine")
+        return torch.device(name if ":" in name else f"cuda:{local_rank}")
+    if name != "cpu":
+        raise AdafuseError(f"--device must be auto, cpu or cuda[:N], got {name!r}")
+    return torch.device("cpu")
+
+
+def step_seed(seed: int, step: int, rank: int) -> int:
+    """A seed for (run seed, step, rank): equal inputs give equal seeds, any change a new
+    one."""
+    return int(np.random.SeedSequence([seed, step, rank]).generate_state(1, np.uint64)[0] >> 1)
+
+
+class StepBatches:
+    """Index batches for steps ``start, start + 1, ...`` (infinite): step s takes batch
+    ``s mod steps_per_epoch`` of epoch ``s // steps_per_epoch``'s DistributedSampler order."""
+
+    def __init__(self, sampler: DistributedSampler, batch_size: int, start: int) -> None:
+        self.sampler = sampler
+        self.batch_size = batch_size
+        self.start = start
+        self.steps_per_epoch = len(sampler) // batch_size
+
+    def __iter__(self) -> Iterator[list[int]]:
+        epoch, offset = divmod(self.start, self.steps_per_epoch)
+        while True:
+            self.sampler.set_epoch(epoch)
+            order = list(self.sampler)
+            for b in range(offset, self.steps_per_epoch):
+                yield order[b * self.batch_size : (b + 1) * self.batch_size]
+            epoch, offset = epoch + 1, 0
+
+
+def setup_distributed(device: torch.device) -> tuple[int, int, bool]:
+    """(rank, world size, whether this call created the process group)."""
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size(), False
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1:
+        dist.init_process_group(backend="nccl" if device.type == "cuda" else "gloo")
+        return dist.get_rank(), dist.get_world_size(), True
+    return 0, 1, False
+
+
+class CsvLog:
+    """CSV (and TensorBoard, if installed) log on rank 0."""
+
+    def __init__(self, run_dir: Path, start: int, enabled: bool, fields: Sequence[str]) -> None:
+        self.FIELDS = list(fields)
+        self.enabled = enabled
+        self.path = run_dir / "log.csv"
+        self.tb = None
+        if not enabled:
+            return
+        rows: list[dict[str, str]] = []
+        if start > 0 and self.path.is_file():
+            # Rows past the checkpoint were written by the interrupted run and are redone now.
+            with open(self.path, newline="") as fh:
+                rows = [r for r in csv.DictReader(fh) if int(r["step"]) <= start]
+        with open(self.path, "w", newline="") as fh:
+            w = csv.DictWriter(fh, self.FIELDS)
+            w.writeheader()
+            w.writerows(rows)
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except Exception:  # tensorboard not installed: the CSV is the log
+            SummaryWriter = None  # noqa: N806
+        if SummaryWriter is not None:
+            self.tb = SummaryWriter(str(run_dir / "tb"), purge_step=start + 1)
+
+    def write(self, row: dict[str, Any]) -> None:
+        if not self.enabled:
+            return
+        with open(self.path, "a", newline="") as fh:
+            csv.DictWriter(fh, self.FIELDS).writerow({k: row.get(k, "") for k in self.FIELDS})
+        if self.tb is not None:
+            for k, v in row.items():
+                if k != "step" and isinstance(v, float) and not math.isnan(v):
+                    self.tb.add_scalar(k, v, row["step"])
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+def write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)
