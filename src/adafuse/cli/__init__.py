@@ -12,9 +12,9 @@ import sys
 from adafuse import __version__
 from adafuse.core.errors import AdafuseError
 
-from . import synth, train_expert
+from . import evaluate, synth, train_expert, train_fusion
 
-COMMANDS = (synth, train_expert)
+COMMANDS = (synth, train_expert, train_fusion, evaluate)
 
 
 def build_parser() -> argparse.ArgumentParser:

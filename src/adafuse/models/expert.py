@@ -115,6 +115,11 @@ class FastRCNNExpert(nn.Module):
         feature_map = self.backbone(images)
         if select_regions is not None:
             proposals = select_regions(feature_map.detach())
+        return self.score_feature_map(feature_map, proposals)
+
+    def score_feature_map(self, feature_map: Tensor, proposals: Sequence[Tensor]
+                          ) -> ExpertOutput:
+        """The head part of `forward`: regions of a (B, C, H/s, W/s) backbone feature map."""
         out = self.head(feature_map, proposals)
         return ExpertOutput(
             features=out.features,

@@ -1,0 +1,212 @@
+"""``adafuse evaluate``: AP of trained runs (experts and fused detectors) on one split.
+
+Expert runs (``train-expert``) and fusion runs (``train-fusion``) can be mixed; every expert is
+loaded and run once per frame (`adafuse.engine.fused_eval.detect_all`), so evaluating all
+methods of one expert set costs about as much as evaluating its experts.
+
+Sensor dropout at test time: ``drops`` lists ``(modality, start, end)`` with ``start`` and
+``end`` fractions of each sequence's frames (0.4, 0.7 = the middle stretch); on those frames the
+sensor is missing for every method.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from adafuse.core.errors import AdafuseError
+from adafuse.data.loader import load_dataset_index
+from adafuse.data.multimodal import MultiModalDataset, MultiModalSample
+from adafuse.engine.checkpoint import load_weights
+from adafuse.engine.common import resolve_device
+from adafuse.engine.experts_io import ExpertRun, load_expert_run, shared_proposals
+from adafuse.engine.fused_eval import detect_all
+from adafuse.engine.simple_eval import evaluate_by_condition
+from adafuse.engine.train_expert import dataset_conditions
+from adafuse.engine.train_fusion import (
+    build_fused_detector,
+    flow_settings_for,
+    frames_report,
+    mean_weights_by_condition,
+)
+
+__all__ = ["SensorDrop", "evaluate_runs", "format_report", "parse_sensor_drop"]
+
+
+@dataclass(frozen=True)
+class SensorDrop:
+    """The ``modality`` sensor is missing on frames in [start, end) of every sequence
+    (fractions of the sequence's frames)."""
+
+    modality: str
+    start: float
+    end: float
+
+
+def parse_sensor_drop(text: str) -> SensorDrop:
+    """``depth:0.4-0.7`` -> SensorDrop("depth", 0.4, 0.7); ``depth`` alone = the whole split."""
+    mod, _, span = text.partition(":")
+    if not mod:
+        raise AdafuseError(f"--drop-sensor {text!r}: expected MODALITY[:START-END]")
+    if not span:
+        return SensorDrop(mod, 0.0, 1.0)
+    try:
+        a, b = (float(x) for x in span.split("-"))
+    except ValueError:
+        raise AdafuseError(f"--drop-sensor {text!r}: expected MODALITY:START-END with "
+                           "fractions, e.g. depth:0.4-0.7") from None
+    if not 0 <= a < b <= 1:
+        raise AdafuseError(f"--drop-sensor {text!r}: need 0 <= START < END <= 1")
+    return SensorDrop(mod, a, b)
+
+
+def _run_kind(run_dir: Path) -> str:
+    path = run_dir / "config.json"
+    try:
+        cfg = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise AdafuseError(f"{path}: cannot read the run config ({exc})") from None
+    if "method" in cfg and "experts" in cfg:
+        return "fusion"
+    if "modality" in cfg and "arch" in cfg:
+        return "expert"
+    raise AdafuseError(f"{path}: neither a train-expert nor a train-fusion run config")
+
+
+def _sequence_positions(dataset: MultiModalDataset) -> list[float]:
+    """Each frame's position in its sequence as a fraction in [0, 1)."""
+    seqs = [str(im.get("sequence", "")) for im in dataset.images]
+    counts: dict[str, int] = {}
+    for s in seqs:
+        counts[s] = counts.get(s, 0) + 1
+    seen: dict[str, int] = {}
+    pos = []
+    for s in seqs:
+        pos.append(seen.get(s, 0) / counts[s])
+        seen[s] = seen.get(s, 0) + 1
+    return pos
+
+
+def evaluate_runs(
+    run_dirs: Sequence[str | Path],
+    *,
+    data: str | Path,
+    split: str = "test",
+    drops: Sequence[SensorDrop] = (),
+    device: str = "auto",
+    max_images: int | None = None,
+    progress: bool = True,
+) -> tuple[dict[str, Any], dict[str, list[dict[str, Any]]]]:
+    """AP at IoU 0.6 and 0.4 (overall, per condition, far outdoor people) of every run, and the
+    per-frame records (detections, gate weights) of every run.
+
+    Returns (report, frames): report["methods"][name] holds ``iou_0.6``/``iou_0.4`` tables,
+    ``mean_frame_weights_by_condition`` for fused methods and ``frames_without_input``.
+    """
+    dev = resolve_device(device)
+    dirs = [Path(r) for r in run_dirs]
+    if not dirs:
+        raise AdafuseError("give at least one run folder to evaluate")
+    expert_runs: dict[str, ExpertRun] = {}
+
+    def expert(path: str | Path) -> ExpertRun:
+        key = str(Path(path).resolve())
+        if key not in expert_runs:
+            expert_runs[key] = load_expert_run(path)
+        return expert_runs[key]
+
+    named_experts: dict[str, ExpertRun] = {}
+    fused = {}
+    for d in dirs:
+        if _run_kind(d) == "expert":
+            r = expert(d)
+            if r.modality in named_experts and named_experts[r.modality] is not r:
+                raise AdafuseError(f"{d}: a second {r.modality} expert; evaluate one expert "
+                                   "per modality at a time")
+            named_experts[r.modality] = r
+            continue
+        cfg = json.loads((d / "config.json").read_text())
+        runs = [expert(e) for e in cfg["experts"]]
+        state, _ = load_weights(d / "model.safetensors")
+        det = build_fused_detector(cfg["method"], runs, cfg.get("box_source", "gated"))
+        if det.fusion_head is not None:
+            try:
+                det.fusion_head.load_state_dict(state)
+            except (RuntimeError, KeyError) as exc:
+                raise AdafuseError(f"{d / 'model.safetensors'}: does not fit a "
+                                   f"{cfg['method']} head ({str(exc).splitlines()[0]})") from None
+        name = d.name
+        if name in fused:
+            name = str(d)
+        fused[name] = det.to(dev)
+    by_mod: dict[str, ExpertRun] = {}
+    for r in expert_runs.values():
+        if r.modality in by_mod and by_mod[r.modality] is not r:
+            raise AdafuseError(f"{r.run_dir} and {by_mod[r.modality].run_dir} are both "
+                               f"{r.modality} experts; one pass evaluates one per modality")
+        by_mod[r.modality] = r
+    all_runs = list(by_mod.values())
+    mods = [r.modality for r in all_runs]
+    for dr in drops:
+        if dr.modality not in mods:
+            raise AdafuseError(f"--drop-sensor {dr.modality}: no evaluated run uses it "
+                               f"(modalities: {', '.join(mods)})")
+    ann = load_dataset_index(Path(data))
+    scale = all_runs[0].config.scale
+    if any(r.config.scale != scale for r in all_runs):
+        raise AdafuseError("the runs were trained at different --scale; evaluate them apart")
+    dataset = MultiModalDataset(root=data, split=split, modalities=mods, scale=scale,
+                                flow=flow_settings_for(all_runs), annotations=ann)
+    proposals = shared_proposals(all_runs, dataset[0].size[0])
+    positions = _sequence_positions(dataset)
+
+    def present(pos: int, _sample: MultiModalSample) -> list[bool]:
+        f = positions[pos]
+        return [not any(dr.modality == m and dr.start <= f < dr.end for dr in drops)
+                for m in mods]
+
+    results = detect_all(dataset, proposals, fused=fused,
+                         experts={m: r.model.to(dev) for m, r in named_experts.items()},
+                         device=dev, present_fn=present if drops else None,
+                         max_images=max_images, progress=progress)
+    conditions = dataset_conditions(dataset.parts[0])
+    report: dict[str, Any] = {
+        "data": str(data), "split": split, "frames": len(next(iter(results.values())).frames),
+        "drops": [vars(d) for d in drops], "runs": [str(d) for d in dirs], "methods": {}}
+    for name, res in results.items():
+        entry: dict[str, Any] = {"modalities": list(res.modalities),
+                                 "frames_without_input": res.skipped}
+        if res.skipped:
+            entry["why_no_input"] = res.skip_reason
+        for iou in (0.6, 0.4):
+            by = evaluate_by_condition(res.image_results(), iou, conditions=conditions)
+            entry[f"iou_{iou}"] = {k: v.as_dict() for k, v in by.items()}
+        if name in fused and fused[name].method != "late":  # late fusion has no weights
+            entry["mean_frame_weights_by_condition"] = mean_weights_by_condition(res)
+        report["methods"][name] = entry
+    frames = {name: frames_report(res) for name, res in results.items()}
+    return report, frames
+
+
+def format_report(report: dict[str, Any], iou: float = 0.6) -> str:
+    """A table: one row per method, AP per subset (percent)."""
+    methods = report["methods"]
+    if not methods:
+        return "(no methods)"
+    subsets = list(next(iter(methods.values()))[f"iou_{iou}"])
+    width = max(len(n) for n in methods) + 2
+    lines = [f"AP at IoU {iou} (percent), {report['split']} split, {report['frames']} frames"
+             + (f", sensors dropped: {report['drops']}" if report["drops"] else ""),
+             "method".ljust(width) + "".join(f"{s[:13]:>14s}" for s in subsets)]
+    for name, entry in methods.items():
+        cells = []
+        for s in subsets:
+            ap = entry[f"iou_{iou}"][s]["ap"]
+            cells.append(f"{'n/a' if ap is None or math.isnan(ap) else f'{100 * ap:.1f}':>14s}")
+        lines.append(name.ljust(width) + "".join(cells))
+    return "\n".join(lines)
+

@@ -1,0 +1,80 @@
+"""Loading trained expert runs (the output folders of ``adafuse train-expert``)."""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+from adafuse.core.errors import AdafuseError
+from adafuse.data.modalities import get_modality
+from adafuse.engine.checkpoint import load_weights
+from adafuse.engine.train_expert import TrainExpertConfig, build_proposals, config_from_run
+from adafuse.models import FastRCNNExpert, build_expert
+from adafuse.ops import SlidingWindowProposals
+
+__all__ = ["ExpertRun", "check_compatible", "load_expert_run", "shared_proposals"]
+
+WEIGHTS_NAME = "model.safetensors"
+
+
+@dataclass
+class ExpertRun:
+    """A trained expert: its run folder, resolved stage-1 config, model and weights digest."""
+
+    run_dir: Path
+    config: TrainExpertConfig
+    model: FastRCNNExpert
+    weights_sha256: str
+
+    @property
+    def modality(self) -> str:
+        return self.config.modality
+
+
+def load_expert_run(run_dir: str | Path) -> ExpertRun:
+    """Read ``run_dir/config.json`` and ``run_dir/model.safetensors`` (no pickle)."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise AdafuseError(f"{run_dir}: no such expert run folder")
+    weights = run_dir / WEIGHTS_NAME
+    if not weights.is_file():
+        raise AdafuseError(f"{weights}: missing; is {run_dir} a finished train-expert run?")
+    cfg = config_from_run(run_dir)
+    state, _ = load_weights(weights)
+    model = build_expert(cfg.arch, in_channels=get_modality(cfg.modality).channels)
+    try:
+        model.load_state_dict(state)
+    except (RuntimeError, KeyError) as exc:
+        raise AdafuseError(f"{weights}: does not fit a {cfg.arch} {cfg.modality} expert "
+                           f"({str(exc).splitlines()[0]})") from None
+    model.eval()
+    digest = hashlib.sha256(weights.read_bytes()).hexdigest()
+    return ExpertRun(run_dir=run_dir, config=cfg, model=model, weights_sha256=digest)
+
+
+_SHARED_KEYS = ("arch", "scale", "proposal_min_height", "proposal_max_height",
+                "proposal_height_step", "proposal_aspect_ratios", "proposal_stride_fraction")
+
+
+def check_compatible(runs: list[ExpertRun]) -> None:
+    """Experts fused together must differ only in modality: same architecture (one gate
+    shape), same image scale and the same sliding windows (they score the same regions)."""
+    if len(runs) < 2:
+        raise AdafuseError(f"fusion needs at least 2 expert runs, got {len(runs)}")
+    mods = [r.modality for r in runs]
+    if len(set(mods)) != len(mods):
+        raise AdafuseError(f"expert runs repeat a modality: {', '.join(mods)}")
+    first = runs[0]
+    for r in runs[1:]:
+        for key in _SHARED_KEYS:
+            a, b = getattr(first.config, key), getattr(r.config, key)
+            if (list(a) if isinstance(a, tuple | list) else a) != (
+                    list(b) if isinstance(b, tuple | list) else b):
+                raise AdafuseError(f"{r.run_dir}: {key} is {b!r} but {first.run_dir} has "
+                                   f"{a!r}; fused experts must share it")
+
+
+def shared_proposals(runs: list[ExpertRun], image_height: int) -> SlidingWindowProposals:
+    """The sliding windows all (compatible) experts were trained with."""
+    return build_proposals(runs[0].config, image_height)

@@ -1,0 +1,486 @@
+"""Training stage 2: the gate (MoDE, switching) or the late-fusion head over frozen experts.
+
+The experts come from ``adafuse train-expert`` runs and stay frozen (no gradients; a test checks
+their weights are bit-identical afterwards). Training runs on the *validation* split only, as in
+the paper, so the gate learns where each expert is right on data the experts never saw. During
+training dropout runs after every expert layer (0.1 after each ReLU, 0.5 in the fully connected
+layers, as in the authors' release) as augmentation for the gate; at test time it is off.
+
+Regions are sampled as in stage 1 (64 per image, at most 25% foreground at IoU >= 0.6,
+background below 0.4, ignored people neither); hard negatives are scored by the mean of the
+experts' person probabilities. Loss: MoDE and switching train the gate with the mixture
+negative log-likelihood ``-log sum_i g_i p_i(y)``; late fusion trains its classifier with
+cross-entropy. ``average`` has nothing to train (``iters`` is 0) and is only evaluated.
+
+``sensor_dropout`` (beyond the paper; default 0): the probability, per training image, that
+one expert chosen at random is marked missing (features zeroed, weight removed), so the gate
+also learns from frames with a sensor gone.
+
+Seeding, atomic checkpoints, ``--resume`` to the same result, CSV/TensorBoard logs, periodic
+validation AP and DistributedDataParallel (torchrun) work as in stage 1
+(`adafuse.engine.train_expert`). Outputs in RUN_DIR: ``config.json``, ``log.csv``,
+``checkpoint.safetensors``, ``model.safetensors`` (the fusion head; the experts stay in their
+own runs, named with their weights' sha256 in the config), ``test_eval.json`` and
+``test_frames.json`` (per frame: detections with their expert weights, and the frame's mean
+gate weight per modality).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import platform
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import Tensor, nn
+from torch.utils.data import DataLoader, DistributedSampler
+from tqdm.auto import tqdm
+
+from adafuse.core.errors import AdafuseError
+from adafuse.data.flow import FlowSettings
+from adafuse.data.loader import load_dataset_index
+from adafuse.data.multimodal import MultiModalBatch, MultiModalDataset, collate_multimodal
+from adafuse.detector import FUSION_METHODS, FusedDetector, build_fusion_head
+from adafuse.engine.checkpoint import (
+    load_checkpoint,
+    restore_rng_state,
+    save_checkpoint,
+    save_weights,
+    tensor_digest,
+)
+from adafuse.engine.common import (
+    CsvLog,
+    StepBatches,
+    resolve_device,
+    setup_distributed,
+    step_seed,
+    write_json,
+)
+from adafuse.engine.experts_io import (
+    ExpertRun,
+    check_compatible,
+    load_expert_run,
+    shared_proposals,
+)
+from adafuse.engine.fused_eval import MethodResults, detect_all
+from adafuse.engine.simple_eval import evaluate_by_condition
+from adafuse.engine.train_expert import CHECKPOINT_NAME, dataset_conditions
+from adafuse.fusion import gate_weights, mixture_nll
+from adafuse.ops import RegionSampler, SlidingWindowProposals
+
+__all__ = ["LOG_FIELDS", "TrainFusionConfig", "TrainFusionResult", "build_fusion_config",
+           "build_fused_detector", "flow_settings_for", "frames_report",
+           "fusion_training_step", "mean_weights_by_condition", "train_fusion"]
+
+LOG_FIELDS = ("step", "epoch", "lr", "loss", "fg_fraction", "mean_gate_weights",
+              "images_per_s", "val_ap")
+_RESUMABLE_KEYS = {"iters", "val_every", "checkpoint_every", "log_every", "workers", "device",
+                   "progress", "test_eval", "max_eval_images"}
+
+
+@dataclass
+class TrainFusionConfig:
+    """The resolved settings of a stage-2 run (written to RUN_DIR/config.json and into every
+    checkpoint). Build it with `build_fusion_config`."""
+
+    data: str
+    method: str
+    experts: tuple[str, ...]
+    out: str
+    iters: int = 2500
+    lr: float = 0.001
+    momentum: float = 0.9
+    weight_decay: float = 0.0005
+    lr_step: int = 100000
+    lr_gamma: float = 0.1
+    relu_dropout: float = 0.1
+    fc_dropout: float = 0.5
+    sensor_dropout: float = 0.0
+    box_source: str = "gated"
+    seed: int = 0
+    device: str = "auto"
+    images_per_batch: int = 2
+    regions_per_image: int = 64
+    fg_fraction: float = 0.25
+    hard_negative_fraction: float = 0.5
+    hard_negative_pool: int = 512
+    val_every: int = 500
+    checkpoint_every: int = 500
+    log_every: int = 20
+    workers: int = 1
+    test_eval: bool = True
+    max_eval_images: int | None = None
+    progress: bool = True
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def build_fusion_config(**settings: Any) -> TrainFusionConfig:
+    """Validate settings (one-line `AdafuseError` naming the option); ``average`` gets 0
+    iterations (nothing to train)."""
+    settings = {k: v for k, v in settings.items() if v is not None}
+    if "experts" in settings:
+        settings["experts"] = tuple(str(e) for e in settings["experts"])
+    if settings.get("method") == "average":
+        settings["iters"] = 0
+    try:
+        cfg = TrainFusionConfig(**settings)
+    except TypeError as exc:
+        raise AdafuseError(f"bad fusion setting: {exc}") from None
+    checks = [
+        (cfg.method in FUSION_METHODS,
+         f"--method must be one of {', '.join(FUSION_METHODS)}, got {cfg.method!r}"),
+        (len(cfg.experts) >= 2, f"--experts needs at least 2 expert runs, got {len(cfg.experts)}"),
+        (cfg.iters >= (0 if cfg.method == "average" else 1), "--iters must be >= 1"),
+        (cfg.lr > 0, "--lr must be positive"),
+        (0 <= cfg.momentum < 1, "--momentum must be in [0, 1)"),
+        (cfg.weight_decay >= 0, "--weight-decay must be >= 0"),
+        (cfg.lr_step >= 1, "--lr-step must be >= 1"),
+        (0 < cfg.lr_gamma <= 1, "--lr-gamma must be in (0, 1]"),
+        (0 <= cfg.relu_dropout < 1, "--relu-dropout must be in [0, 1)"),
+        (0 <= cfg.fc_dropout < 1, "--fc-dropout must be in [0, 1)"),
+        (0 <= cfg.sensor_dropout <= 1, "--sensor-dropout must be in [0, 1]"),
+        (cfg.images_per_batch >= 1, "--images-per-batch must be >= 1"),
+        (cfg.regions_per_image >= 1, "--regions-per-image must be >= 1"),
+        (0 <= cfg.hard_negative_fraction <= 1, "--hard-negative-fraction must be in [0, 1]"),
+        (cfg.hard_negative_pool >= 1, "--hard-negative-pool must be >= 1"),
+        (cfg.val_every >= 0, "--val-every must be >= 0 (0 = only at the end)"),
+        (cfg.checkpoint_every >= 1, "--checkpoint-every must be >= 1"),
+        (cfg.workers >= 0, "--workers must be >= 0"),
+    ]
+    for ok, message in checks:
+        if not ok:
+            raise AdafuseError(message)
+    return cfg
+
+
+def build_fused_detector(method: str, runs: list[ExpertRun], box_source: str = "gated",
+                         fusion_head: nn.Module | None = None) -> FusedDetector:
+    """A `FusedDetector` over loaded expert runs with a fresh (or the given) fusion head."""
+    check_compatible(runs)
+    experts = [r.model for r in runs]
+    c, p, _ = experts[0].feature_shape
+    head = fusion_head if fusion_head is not None else build_fusion_head(
+        method, runs[0].config.arch, len(runs), c, p)
+    return FusedDetector(experts=experts, modalities=[r.modality for r in runs], method=method,
+                         fusion_head=head, box_source=box_source)
+
+
+def flow_settings_for(runs: list[ExpertRun]) -> FlowSettings:
+    """The optical-flow settings of the flow expert among ``runs`` (default settings if none)."""
+    flow_runs = [r for r in runs if "flow" in r.modality]
+    return FlowSettings(method=flow_runs[0].config.flow_method if flow_runs else "auto")
+
+
+@dataclass
+class _Step:
+    loss: Tensor
+    num_foreground: int
+    num_regions: int
+    mean_weights: Tensor | None  # (M,) mean gate weight over the batch's regions
+
+
+def fusion_training_step(
+    detector: FusedDetector,
+    head: nn.Module,
+    batch: MultiModalBatch,
+    proposals: SlidingWindowProposals,
+    sampler: RegionSampler,
+    generator: torch.Generator,
+    device: torch.device,
+    sensor_dropout: float = 0.0,
+) -> _Step:
+    """One stage-2 forward (no backward). ``head`` is ``detector.fusion_head``, possibly
+    DDP-wrapped. The experts run without gradients, in whatever mode they are in (train mode
+    = stage-2 dropout)."""
+    experts = list(detector.experts)
+    m = len(experts)
+    with torch.no_grad():
+        fmaps = [e.backbone(x.to(device, non_blocking=True))
+                 for e, x in zip(experts, batch.images, strict=True)]
+        regions, labels, masks = [], [], []
+        for i, (boxes, ignore, size) in enumerate(
+            zip(batch.boxes, batch.ignore, batch.sizes, strict=True)
+        ):
+            def score(b: Tensor, i: int = i) -> Tensor:
+                b = b.to(device)
+                return torch.stack([e.score_regions(f[i : i + 1], b)
+                                    for e, f in zip(experts, fmaps, strict=True)]).mean(0)
+
+            s = sampler(proposals(size), boxes[~ignore], boxes[ignore], generator=generator,
+                        score_fn=score if sampler.hard_negative_fraction > 0 else None)
+            regions.append(s.boxes.to(device))
+            labels.append(s.labels)
+            present = torch.ones(m, dtype=torch.bool)
+            if sensor_dropout > 0 and float(torch.rand(1, generator=generator)) < sensor_dropout:
+                present[int(torch.randint(m, (1,), generator=generator))] = False
+            masks.append(present.expand(len(s), m))
+        outs = [e.score_feature_map(f, regions) for e, f in zip(experts, fmaps, strict=True)]
+    y = torch.cat(labels).to(device)
+    mask = torch.cat(masks).to(device)
+    # A missing sensor's features are zeros (what the gate sees at test time too).
+    features = [o.features * mask[:, k].to(o.features.dtype).view(-1, 1, 1, 1)
+                for k, o in enumerate(outs)]
+    if detector.method == "late":
+        loss = nn.functional.cross_entropy(head(features), y)
+        mean_w = None
+    else:
+        w = gate_weights(head(features), mask)
+        probs = torch.stack([o.class_probs for o in outs], dim=1)
+        loss = mixture_nll(w, probs, y)
+        mean_w = w.detach().mean(dim=0)
+    return _Step(loss=loss, num_foreground=int((y > 0).sum()), num_regions=int(y.numel()),
+                 mean_weights=mean_w)
+
+
+@dataclass
+class TrainFusionResult:
+    """What `train_fusion` returns (on every rank)."""
+
+    step: int
+    head_digest: str
+    expert_digests_before: list[str]
+    expert_digests_after: list[str]
+    val_history: list[tuple[int, float]] = field(default_factory=list)
+    test: dict[str, Any] | None = None
+    loss_history: list[tuple[int, float]] = field(default_factory=list)
+
+
+def frames_report(res: MethodResults) -> list[dict[str, Any]]:
+    """Per-frame JSON records: detections ``[x1, y1, x2, y2, score]`` with their expert
+    weights, the frame's mean weight per modality, sensors present."""
+    out = []
+    for f in res.frames:
+        out.append({
+            "image_id": f.image_id, "sequence": f.sequence, "frame_index": f.frame_index,
+            "condition": f.condition, "present": dict(zip(res.modalities, f.present,
+                                                          strict=True)),
+            "frame_weights": {m: (None if math.isnan(float(w)) else float(w))
+                              for m, w in zip(res.modalities, f.frame_weights, strict=False)},
+            "detections": [[*map(float, b), float(s)] for b, s in
+                           zip(f.result.det_boxes, f.result.det_scores, strict=True)],
+            "detection_weights": f.det_weights.round(4).tolist(),
+        })
+    return out
+
+
+def _check_resume(saved: dict[str, Any], cfg: TrainFusionConfig, path: Path) -> None:
+    import json
+
+    current = json.loads(json.dumps(cfg.to_dict()))
+    diff = [k for k in current if k not in _RESUMABLE_KEYS and saved.get(k) != current[k]]
+    if diff:
+        details = ", ".join(f"{k}: {saved.get(k)!r} -> {current[k]!r}" for k in diff)
+        raise AdafuseError(f"{path}: cannot --resume with different settings ({details})")
+
+
+def train_fusion(cfg: TrainFusionConfig, *, resume: bool = False) -> TrainFusionResult:
+    """Run (or continue) stage-2 training; see the module docstring."""
+    device = resolve_device(cfg.device, int(os.environ.get("LOCAL_RANK", "0")))
+    rank, world, created_group = setup_distributed(device)
+    try:
+        return _train(cfg, resume, device, rank, world)
+    finally:
+        if created_group:
+            dist.destroy_process_group()
+
+
+def _train(cfg: TrainFusionConfig, resume: bool, device: torch.device, rank: int,
+           world: int) -> TrainFusionResult:
+    run_dir = Path(cfg.out)
+    main = rank == 0
+    ckpt_path = run_dir / CHECKPOINT_NAME
+    if resume and not ckpt_path.is_file():
+        raise AdafuseError(f"{ckpt_path}: no checkpoint to --resume from")
+    if not resume and (ckpt_path.is_file() or (run_dir / "model.safetensors").is_file()):
+        raise AdafuseError(f"{run_dir}: already holds a run; pass --resume to continue it or "
+                           "choose another --out")
+    runs = [load_expert_run(r) for r in cfg.experts]
+    detector = build_fused_detector(cfg.method, runs, cfg.box_source)
+    if cfg.box_source != "gated" and cfg.box_source not in detector.modalities:
+        raise AdafuseError(f"--box-source {cfg.box_source!r} is not one of the experts' "
+                           f"modalities {', '.join(detector.modalities)}")
+    detector.freeze_experts()
+    detector.to(device)
+    digests_before = [tensor_digest(e.state_dict()) for e in detector.experts]
+    data = load_dataset_index(Path(cfg.data))
+    flow = flow_settings_for(runs)
+    scale = runs[0].config.scale
+    mods = list(detector.modalities)
+    val_ds = MultiModalDataset(root=cfg.data, split="val", modalities=mods, scale=scale,
+                               flow=flow, annotations=data)
+    test_ds = (MultiModalDataset(root=cfg.data, split="test", modalities=mods, scale=scale,
+                                 flow=flow, annotations=data) if cfg.test_eval else None)
+    proposals = shared_proposals(runs, val_ds[0].size[0])
+    resolved = {**cfg.to_dict(), "modalities": mods, "arch": runs[0].config.arch,
+                "expert_weights_sha256": [r.weights_sha256 for r in runs],
+                "world_size": world, "device_resolved": str(device),
+                "torch": torch.__version__, "python": platform.python_version()}
+
+    head = detector.fusion_head
+    torch.manual_seed(cfg.seed)
+    if head is not None:
+        # Same initial weights on every rank and for every rerun of this seed.
+        for mod in head.modules():
+            if hasattr(mod, "reset_parameters"):
+                mod.reset_parameters()
+    params = list(head.parameters()) if head is not None else []
+    optimizer = (torch.optim.SGD(params, lr=cfg.lr, momentum=cfg.momentum,
+                                 weight_decay=cfg.weight_decay) if params else None)
+    scheduler = (torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.lr_step,
+                                                 gamma=cfg.lr_gamma) if optimizer else None)
+    start = 0
+    if resume:
+        ckpt = load_checkpoint(ckpt_path)
+        _check_resume(ckpt.config, cfg, ckpt_path)
+        try:
+            head.load_state_dict(ckpt.model)
+            optimizer.load_state_dict(ckpt.optimizer)
+        except (RuntimeError, ValueError, KeyError, AttributeError) as exc:
+            raise AdafuseError(f"{ckpt_path}: does not fit this fusion head ({exc})") from None
+        scheduler.load_state_dict(ckpt.scheduler)
+        restore_rng_state(ckpt.rng)
+        start = ckpt.step
+    if main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        write_json(run_dir / "config.json", resolved)
+
+    result = TrainFusionResult(step=start, head_digest="", expert_digests_before=digests_before,
+                               expert_digests_after=[])
+    if cfg.iters > start:
+        _loop(cfg, detector, head, optimizer, scheduler, val_ds, proposals, device, rank,
+              world, start, resolved, result)
+    detector.eval()
+    result.expert_digests_after = [tensor_digest(e.state_dict()) for e in detector.experts]
+    if result.expert_digests_after != digests_before:
+        raise RuntimeError("stage 2 changed an expert's weights; experts must stay frozen")
+    state = head.state_dict() if head is not None else {}
+    result.head_digest = tensor_digest(state) if state else ""
+    if main:
+        save_weights(run_dir / "model.safetensors", state, resolved)
+        if test_ds is not None:
+            res = detect_all(test_ds, proposals, fused={cfg.method: detector}, device=device,
+                             max_images=cfg.max_eval_images, progress=cfg.progress)[cfg.method]
+            report: dict[str, Any] = {"step": result.step, "method": cfg.method,
+                                      "modalities": mods}
+            for iou in (0.6, 0.4):
+                by = evaluate_by_condition(res.image_results(), iou,
+                                           conditions=dataset_conditions(test_ds.parts[0]))
+                report[f"iou_{iou}"] = {k: v.as_dict() for k, v in by.items()}
+            if cfg.method != "late":  # late fusion has no per-expert weights
+                report["mean_frame_weights_by_condition"] = mean_weights_by_condition(res)
+            result.test = report
+            write_json(run_dir / "test_eval.json", report)
+            write_json(run_dir / "test_frames.json", frames_report(res))
+        write_json(run_dir / "summary.json", {
+            "step": result.step, "fusion_head_sha256": result.head_digest,
+            "expert_weights_unchanged": True, "val_history": result.val_history})
+    return result
+
+
+def mean_weights_by_condition(res: MethodResults) -> dict[str, dict[str, float]]:
+    """Mean per-frame expert weight per condition label and over all frames (``all``), over
+    the frames that have one (not those where the method had no input)."""
+    groups: dict[str, list[np.ndarray]] = {}
+    for f in res.frames:
+        if f.frame_weights.size and not np.isnan(f.frame_weights).any():
+            groups.setdefault(f.condition, []).append(f.frame_weights)
+            groups.setdefault("all", []).append(f.frame_weights)
+    return {c: dict(zip(res.modalities, map(float, np.mean(ws, axis=0)), strict=True))
+            for c, ws in groups.items()}
+
+
+def _loop(cfg: TrainFusionConfig, detector: FusedDetector, head: nn.Module,
+          optimizer: torch.optim.Optimizer, scheduler: Any, val_ds: MultiModalDataset,
+          proposals: SlidingWindowProposals, device: torch.device, rank: int, world: int,
+          start: int, resolved: dict[str, Any], result: TrainFusionResult) -> None:
+    main = rank == 0
+    run_dir = Path(cfg.out)
+    sampler = RegionSampler(regions_per_image=cfg.regions_per_image, fg_fraction=cfg.fg_fraction,
+                            hard_negative_fraction=cfg.hard_negative_fraction,
+                            hard_negative_pool=cfg.hard_negative_pool)
+    dist_sampler = DistributedSampler(val_ds, num_replicas=world, rank=rank, shuffle=True,
+                                      seed=cfg.seed, drop_last=True)
+    if len(dist_sampler) < cfg.images_per_batch:
+        raise AdafuseError(f"{cfg.data}: the val split has {len(val_ds)} images, fewer than "
+                           f"{cfg.images_per_batch} per batch x {world} processes")
+    batches = StepBatches(dist_sampler, cfg.images_per_batch, start)
+    loader = DataLoader(val_ds, batch_sampler=batches, collate_fn=collate_multimodal,
+                        num_workers=cfg.workers, pin_memory=device.type == "cuda")
+    net: nn.Module = head
+    if world > 1:
+        net = nn.parallel.DistributedDataParallel(
+            head, device_ids=[device.index] if device.type == "cuda" else None)
+    log = CsvLog(run_dir, start, enabled=main, fields=LOG_FIELDS)
+    name = "+".join(detector.modalities)
+    bar = tqdm(total=cfg.iters, initial=start, desc=f"train {cfg.method}/{name}",
+               disable=not (main and cfg.progress), dynamic_ncols=True)
+    window: list[tuple[float, float]] = []
+    weights_window: list[Tensor] = []
+    t_window = time.perf_counter()
+    for e in detector.experts:
+        e.set_dropout(relu_p=cfg.relu_dropout, fc_p=cfg.fc_dropout)
+    it = iter(loader)
+    step = start
+    try:
+        while step < cfg.iters:
+            batch = next(it)
+            seed = step_seed(cfg.seed, step, rank)
+            torch.manual_seed(seed)
+            gen = torch.Generator().manual_seed(seed + 1)
+            detector.train()  # the experts' stage-2 dropout is on in train mode only
+            out = fusion_training_step(detector, net, batch, proposals, sampler, gen, device,
+                                       cfg.sensor_dropout)
+            optimizer.zero_grad(set_to_none=True)
+            out.loss.backward()
+            optimizer.step()
+            scheduler.step()
+            step += 1
+            window.append((float(out.loss.detach()),
+                           out.num_foreground / max(out.num_regions, 1)))
+            if out.mean_weights is not None:
+                weights_window.append(out.mean_weights.cpu())
+            if not math.isfinite(window[-1][0]):
+                raise AdafuseError(f"stage 2 diverged at step {step} (loss {window[-1][0]}); "
+                                   "lower --lr")
+            bar.update(1)
+            if step % cfg.log_every == 0 or step == cfg.iters:
+                mean = np.mean(np.asarray(window), axis=0)
+                now = time.perf_counter()
+                ips = len(window) * cfg.images_per_batch * world / max(now - t_window, 1e-9)
+                gw = (" ".join(f"{m}={float(w):.2f}" for m, w in
+                               zip(detector.modalities, torch.stack(weights_window).mean(0),
+                                   strict=True)) if weights_window else "")
+                bar.set_postfix(loss=f"{mean[0]:.3f}")
+                result.loss_history.append((step, float(mean[0])))
+                log.write({"step": step, "epoch": step // batches.steps_per_epoch,
+                           "lr": optimizer.param_groups[0]["lr"], "loss": float(mean[0]),
+                           "fg_fraction": float(mean[1]), "mean_gate_weights": gw,
+                           "images_per_s": ips})
+                window, weights_window, t_window = [], [], now
+            validate = cfg.val_every > 0 and step % cfg.val_every == 0
+            if main and (validate or step == cfg.iters):
+                # Validation AP on the training (val) split itself: stage 2 has no other
+                # held-out split; it tracks fitting, not generalisation.
+                res = detect_all(val_ds, proposals, fused={cfg.method: detector},
+                                 device=device, max_images=cfg.max_eval_images)[cfg.method]
+                ap = evaluate_by_condition(res.image_results(), 0.6)["all"].ap
+                result.val_history.append((step, ap))
+                log.write({"step": step, "val_ap": ap})
+                bar.write(f"step {step}: val AP@0.6 {100 * ap:.1f}")
+            if main and (step % cfg.checkpoint_every == 0 or step == cfg.iters):
+                save_checkpoint(run_dir / CHECKPOINT_NAME, model=head.state_dict(),
+                                optimizer=optimizer.state_dict(),
+                                scheduler=scheduler.state_dict(), step=step, config=resolved)
+    finally:
+        bar.close()
+        log.close()
+        del it
+    result.step = step

@@ -1,0 +1,127 @@
+"""Training stage 2 and `adafuse evaluate` on the tiny dataset."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from adafuse.cli import main as cli_main
+from adafuse.core.errors import AdafuseError
+from adafuse.engine.checkpoint import load_weights
+from adafuse.engine.evaluate import evaluate_runs, parse_sensor_drop
+from adafuse.engine.train_expert import build_train_config, train_expert
+from adafuse.engine.train_fusion import build_fusion_config, train_fusion
+
+
+@pytest.fixture(scope="module")
+def experts(tiny_data, tmp_path_factory):
+    """rgb, depth and flow CifarNet experts trained 2 steps each (a writable data copy, since
+    flow writes its cache into the dataset folder)."""
+    root = tmp_path_factory.mktemp("fusion")
+    data = root / "data"
+    shutil.copytree(tiny_data, data)
+    runs = {}
+    for mod in ("rgb", "depth", "flow"):
+        cfg = build_train_config(data=str(data), modality=mod, arch="cifarnet",
+                                 out=str(root / mod), iters=2, val_every=0, workers=0,
+                                 test_eval=False, progress=False, flow_method="farneback")
+        train_expert(cfg)
+        runs[mod] = str(root / mod)
+    return data, runs
+
+
+def _cfg(data, runs, out, **kw):
+    settings = dict(data=str(data), method="mode", experts=[runs["rgb"], runs["depth"]],
+                    out=str(out), iters=4, val_every=0, checkpoint_every=2, workers=0,
+                    test_eval=False, progress=False, log_every=2)
+    settings.update(kw)
+    return build_fusion_config(**settings)
+
+
+def test_experts_stay_bit_identical_and_the_gate_learns(experts, tmp_path):
+    data, runs = experts
+    before = {m: load_weights(f"{runs[m]}/model.safetensors")[0] for m in ("rgb", "depth")}
+    res = train_fusion(_cfg(data, runs, tmp_path / "mode", iters=6))
+    assert res.expert_digests_after == res.expert_digests_before
+    for m in ("rgb", "depth"):
+        after = load_weights(f"{runs[m]}/model.safetensors")[0]
+        assert all(torch.equal(before[m][k], after[k]) for k in before[m])
+    head, cfg = load_weights(tmp_path / "mode" / "model.safetensors")
+    assert cfg["modalities"] == ["rgb", "depth"] and cfg["method"] == "mode"
+    assert len(cfg["expert_weights_sha256"]) == 2
+    rows = (tmp_path / "mode" / "log.csv").read_text().splitlines()[1:]
+    assert [r.split(",")[0] for r in rows] == ["2", "4", "6", "6"]  # 3 loss rows, 1 val AP
+
+
+def test_resume_equals_uninterrupted(experts, tmp_path):
+    data, runs = experts
+    whole = train_fusion(_cfg(data, runs, tmp_path / "a", iters=4))
+    train_fusion(_cfg(data, runs, tmp_path / "b", iters=2))
+    rest = train_fusion(_cfg(data, runs, tmp_path / "b", iters=4), resume=True)
+    assert rest.head_digest == whole.head_digest
+    with pytest.raises(AdafuseError, match="already holds a run"):
+        train_fusion(_cfg(data, runs, tmp_path / "a", iters=4))
+    with pytest.raises(AdafuseError, match="different settings"):
+        train_fusion(_cfg(data, runs, tmp_path / "b", iters=6, lr=0.01), resume=True)
+
+
+def test_three_experts_late_fusion_and_average(experts, tmp_path):
+    data, runs = experts
+    three = [runs["rgb"], runs["depth"], runs["flow"]]
+    res = train_fusion(_cfg(data, runs, tmp_path / "m3", experts=three, test_eval=True,
+                            sensor_dropout=0.5))
+    assert set(res.test["mean_frame_weights_by_condition"]["all"]) == {"rgb", "depth", "flow"}
+    frames = json.loads((tmp_path / "m3" / "test_frames.json").read_text())
+    for f in frames:
+        ws = f["frame_weights"]
+        assert sum(ws.values()) == pytest.approx(1.0, abs=1e-4)
+        assert all(len(w) == 3 for w in f["detection_weights"])
+    late = train_fusion(_cfg(data, runs, tmp_path / "late", method="late"))
+    assert late.head_digest
+    avg = train_fusion(_cfg(data, runs, tmp_path / "avg", method="average", iters=None))
+    assert avg.step == 0 and not (tmp_path / "avg" / "log.csv").exists()
+
+
+def test_evaluate_shares_experts_and_handles_a_missing_sensor(experts, tmp_path):
+    data, runs = experts
+    train_fusion(_cfg(data, runs, tmp_path / "mode"))
+    train_fusion(_cfg(data, runs, tmp_path / "late", method="late"))
+    dirs = [runs["rgb"], runs["depth"], tmp_path / "mode", tmp_path / "late"]
+    report, frames = evaluate_runs(dirs, data=data, split="test", device="cpu", progress=False,
+                                   drops=[parse_sensor_drop("depth")])
+    methods = report["methods"]
+    assert set(methods) == {"mode", "late", "expert:rgb", "expert:depth"}
+    n = report["frames"]
+    # Without depth: late fusion and the depth expert have no input on any frame, and MoDE
+    # (two experts) reduces to the RGB expert: same detections, weight 1 on RGB.
+    assert methods["late"]["frames_without_input"] == n
+    assert methods["expert:depth"]["frames_without_input"] == n
+    for f_mode, f_rgb in zip(frames["mode"], frames["expert:rgb"], strict=True):
+        assert f_mode["frame_weights"] == {"rgb": 1.0, "depth": 0.0}
+        a, b = np.array(f_mode["detections"]), np.array(f_rgb["detections"])
+        assert a.shape == b.shape and np.allclose(a, b, atol=1e-4)
+    assert methods["mode"]["iou_0.6"]["all"] == methods["expert:rgb"]["iou_0.6"]["all"]
+
+
+def test_clear_errors(experts, tmp_path, capsys):
+    data, runs = experts
+    with pytest.raises(AdafuseError, match="at least 2 expert runs"):
+        build_fusion_config(data=str(data), method="mode", experts=[runs["rgb"]],
+                            out=str(tmp_path / "x"))
+    with pytest.raises(AdafuseError, match="repeat a modality"):
+        train_fusion(_cfg(data, runs, tmp_path / "x", experts=[runs["rgb"], runs["rgb"]]))
+    with pytest.raises(AdafuseError, match="model.safetensors: missing"):
+        train_fusion(_cfg(data, runs, tmp_path / "x", experts=[runs["rgb"], str(tmp_path)]))
+    with pytest.raises(AdafuseError, match="START-END"):
+        parse_sensor_drop("depth:later")
+    rc = cli_main(["train-fusion", "--method", "mode", "--experts", runs["rgb"], "--data",
+                   str(data), "--out", str(tmp_path / "y")])
+    assert rc == 2
+    assert "adafuse train-fusion: error: --experts needs at least 2" in capsys.readouterr().err
+    out = tmp_path / "ev.json"
+    out.write_text("{}")
+    rc = cli_main(["evaluate", runs["rgb"], "--data", str(data), "--out", str(out), "--quiet"])
+    assert rc == 2 and "exists; pass --overwrite" in capsys.readouterr().err
+    assert out.read_text() == "{}"
