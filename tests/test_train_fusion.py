@@ -6,6 +6,8 @@ import shutil
 import numpy as np
 import pytest
 import torch
+import torch.distributed as dist
+import torch.multiprocessing as mp
 
 from adafuse.cli import main as cli_main
 from adafuse.core.errors import AdafuseError
@@ -103,6 +105,26 @@ def test_evaluate_shares_experts_and_handles_a_missing_sensor(experts, tmp_path)
         a, b = np.array(f_mode["detections"]), np.array(f_rgb["detections"])
         assert a.shape == b.shape and np.allclose(a, b, atol=1e-4)
     assert methods["mode"]["iou_0.6"]["all"] == methods["expert:rgb"]["iou_0.6"]["all"]
+
+
+def _ddp_worker(rank, world, init_file, cfg, out_dir):
+    torch.set_num_threads(1)
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank,
+                            world_size=world)
+    try:
+        result = train_fusion(cfg)
+        (out_dir / f"rank{rank}.txt").write_text(result.head_digest)
+    finally:
+        dist.destroy_process_group()
+
+
+def test_ddp_two_cpu_processes_end_with_identical_gates(experts, tmp_path):
+    data, runs = experts
+    cfg = _cfg(data, runs, tmp_path / "run", iters=2, images_per_batch=1)
+    mp.spawn(_ddp_worker, args=(2, str(tmp_path / "rdv"), cfg, tmp_path), nprocs=2, join=True)
+    d0, d1 = ((tmp_path / f"rank{r}.txt").read_text() for r in (0, 1))
+    assert d0 == d1 and len(d0) == 64
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["world_size"] == 2
 
 
 def test_clear_errors(experts, tmp_path, capsys):

@@ -363,6 +363,11 @@ def _train(cfg: TrainFusionConfig, resume: bool, device: torch.device, rank: int
         raise RuntimeError("stage 2 changed an expert's weights; experts must stay frozen")
     state = head.state_dict() if head is not None else {}
     result.head_digest = tensor_digest(state) if state else ""
+    if world > 1:
+        digests: list[Any] = [None] * world
+        dist.all_gather_object(digests, result.head_digest)
+        if len(set(digests)) != 1:
+            raise RuntimeError(f"DDP ranks ended with different fusion heads: {digests}")
     if main:
         save_weights(run_dir / "model.safetensors", state, resolved)
         if test_ds is not None:
