@@ -94,7 +94,8 @@ def test_evaluate_shares_experts_and_handles_a_missing_sensor(experts, tmp_path)
     report, frames = evaluate_runs(dirs, data=data, split="test", device="cpu", progress=False,
                                    drops=[parse_sensor_drop("depth")])
     methods = report["methods"]
-    assert set(methods) == {"mode", "late", "expert:rgb", "expert:depth"}
+    assert set(methods) == {"mode", "mode/switching", "mode/boxes=rgb", "late", "expert:rgb",
+                            "expert:depth"}
     n = report["frames"]
     # Without depth: late fusion and the depth expert have no input on any frame, and MoDE
     # (two experts) reduces to the RGB expert: same detections, weight 1 on RGB.

@@ -34,6 +34,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     p.add_argument("--max-images", type=positive_int, default=None,
                    help="at most this many evenly spaced frames (default: all)")
+    p.add_argument("--no-variants", action="store_true",
+                   help="do not also report each MoDE run's gate used hard (switching) and "
+                   "with the other box source")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -53,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
     drops = [parse_sensor_drop(t) for t in args.drop_sensor]
     report, frames = evaluate_runs(args.runs, data=args.data, split=args.split, drops=drops,
                                    device=args.device, max_images=args.max_images,
-                                   progress=not args.quiet)
+                                   progress=not args.quiet, variants=not args.no_variants)
     print(format_report(report, 0.6))
     for name, entry in report["methods"].items():
         if entry.get("frames_without_input"):

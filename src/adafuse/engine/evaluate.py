@@ -21,6 +21,7 @@ from typing import Any
 from adafuse.core.errors import AdafuseError
 from adafuse.data.loader import load_dataset_index
 from adafuse.data.multimodal import MultiModalDataset, MultiModalSample
+from adafuse.detector import FusedDetector
 from adafuse.engine.checkpoint import load_weights
 from adafuse.engine.common import resolve_device
 from adafuse.engine.experts_io import ExpertRun, load_expert_run, shared_proposals
@@ -100,9 +101,14 @@ def evaluate_runs(
     device: str = "auto",
     max_images: int | None = None,
     progress: bool = True,
+    variants: bool = True,
 ) -> tuple[dict[str, Any], dict[str, list[dict[str, Any]]]]:
     """AP at IoU 0.6 and 0.4 (overall, per condition, far outdoor people) of every run, and the
     per-frame records (detections, gate weights) of every run.
+
+    With ``variants`` every MoDE run is also reported as ``<run>/switching`` (its gate used
+    hard) and ``<run>/boxes=<other>`` (the other box source: the first modality's expert's
+    boxes, or gated), at no extra expert cost.
 
     Returns (report, frames): report["methods"][name] holds ``iou_0.6``/``iou_0.4`` tables,
     ``mean_frame_weights_by_condition`` for fused methods and ``frames_without_input``.
@@ -143,6 +149,16 @@ def evaluate_runs(
         if name in fused:
             name = str(d)
         fused[name] = det.to(dev)
+        if variants and det.method == "mode":
+            # The same trained gate used hard (the paper's switching baseline), and the
+            # alternative box choice (the release's: the first expert's boxes).
+            fused[f"{name}/switching"] = FusedDetector(
+                experts=list(det.experts), modalities=det.modalities, method="switching",
+                fusion_head=det.fusion_head, box_source=det.box_source)
+            other = det.modalities[0] if det.box_source == "gated" else "gated"
+            fused[f"{name}/boxes={other}"] = FusedDetector(
+                experts=list(det.experts), modalities=det.modalities, method="mode",
+                fusion_head=det.fusion_head, box_source=other)
     by_mod: dict[str, ExpertRun] = {}
     for r in expert_runs.values():
         if r.modality in by_mod and by_mod[r.modality] is not r:

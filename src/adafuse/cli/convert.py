@@ -1,0 +1,144 @@
+"""``adafuse convert``: real datasets into the project's dataset format."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .common import HelpFormatter, non_negative_int, positive_float, positive_int
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("src", metavar="SRC", help="the downloaded dataset folder")
+    p.add_argument("dst", metavar="DST", help="output folder (must be empty or absent)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace DST if it holds a dataset converted before")
+    p.add_argument("--skip-bad", action="store_true",
+                   help="warn about each malformed file or line and leave its frame out, "
+                   "instead of stopping at the first")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "convert",
+        help="convert a real dataset (InOutDoor, RGB-D People, your own) into the project's "
+        "dataset format",
+        description="Convert a downloaded real dataset into the format adafuse synth writes "
+        "(annotations.json, rgb/, depth/ PNGs), so that training and evaluation run on it "
+        "unchanged. The dataset is written to a hidden folder beside DST and renamed at the "
+        "end. See docs/datasets.md.",
+        formatter_class=HelpFormatter,
+    )
+    kinds = p.add_subparsers(dest="dataset", metavar="DATASET", required=True)
+
+    io = kinds.add_parser(
+        "inoutdoor", formatter_class=HelpFormatter,
+        help="InOutDoor RGB-D People (Images/, Depth/, DepthJet/, Annotations/*.yml, "
+        "ImageSets/seq*.txt)",
+        description="Convert InOutDoor RGB-D People. Images are resized to --size, boxes "
+        "(given at --annotation-size) scaled with them and clipped; splits by sequence.")
+    _common(io)
+    io.add_argument("--size", default="960x540", metavar="WxH",
+                    help="output image size (the release used 960x540)")
+    io.add_argument("--annotation-size", default="1920x1080", metavar="WxH",
+                    help="image size the annotation coordinates refer to")
+    io.add_argument("--test-seq", default="seq3", help="sequence of the test split")
+    io.add_argument("--val-seq", default="seq2",
+                    help="sequence of the validation split (training stage 2)")
+    io.add_argument("--folders", default="auto", choices=["auto", "full", "qhd"],
+                    help="read Images/, Depth/, DepthJet/ (full) or ImagesQhd/, DepthQhd/, "
+                    "DepthJetQhd/ (qhd); auto: full where Images/ exists")
+    io.add_argument("--no-depth-jet", action="store_true",
+                    help="do not convert DepthJet/ (the release's own jet colouring)")
+    io.add_argument("--depth-scale", type=positive_float, default=1.0,
+                    help="millimetres per raw depth unit")
+    io.set_defaults(func=run)
+
+    rp = kinds.add_parser(
+        "rgbd-people", formatter_class=HelpFormatter,
+        help="RGB-D People, Unihall (rgb/*.ppm, depth/*.pgm, track_annotations/*.txt)",
+        description="Convert RGB-D People (the folder holding rgb/, depth/, "
+        "track_annotations/, e.g. mensa_seq0_1.1). Disparity becomes millimetres, boxes are "
+        "clipped, people not fully visible are ignored, frames are split at random per "
+        "camera (the paper's protocol; run with --split-seed 0..4 for its 5 splits).")
+    _common(rp)
+    rp.add_argument("--rotate", default="cw", choices=["cw", "ccw", "none"],
+                    help="turn images and boxes by 90 degrees so that people stand upright "
+                    "(check with adafuse check-data DST --preview preview.png)")
+    rp.add_argument("--boxes", default="rgb", choices=["rgb", "depth"],
+                    help="which annotated box becomes the training box (both are kept)")
+    rp.add_argument("--no-swap-bytes", action="store_true",
+                    help="take the PGM values as they are (the release's are byte-swapped)")
+    rp.add_argument("--split-seed", type=non_negative_int, default=0,
+                    help="seed of the random train/test split")
+    rp.add_argument("--train-per-camera", type=positive_int, default=700,
+                    help="training frames per camera (validation frames included)")
+    rp.add_argument("--val-per-camera", type=non_negative_int, default=100,
+                    help="of the training frames, frames per camera that form the validation "
+                    "split (training stage 2)")
+    rp.add_argument("--test-per-camera", type=positive_int, default=300,
+                    help="test frames per camera")
+    rp.set_defaults(func=run)
+
+    own = kinds.add_parser(
+        "own", aliases=["coco"], formatter_class=HelpFormatter,
+        help="your own recordings: COCO annotations.json, rgb/, depth/, other modality "
+        "folders, splits.json",
+        description="Convert your own recordings laid out as docs/datasets.md describes "
+        "(COCO boxes, one folder per modality, splits by sequence).")
+    _common(own)
+    own.add_argument("--category", default="person",
+                     help="name of the people category in annotations.json")
+    own.add_argument("--depth-scale", type=positive_float, default=1.0,
+                     help="millimetres per stored depth unit")
+    own.add_argument("--modalities", default=None, metavar="A,B",
+                     help="modality folders to read besides rgb (default: every folder that "
+                     "holds the first image's file)")
+    own.set_defaults(func=run)
+
+
+def _warn(message: str) -> None:
+    from tqdm import tqdm
+
+    tqdm.write(f"adafuse convert: warning: {message}", file=sys.stderr)
+
+
+def run(args: argparse.Namespace) -> int:
+    from adafuse.data.real.geometry import parse_size
+    from adafuse.data.real.problems import ProblemLog
+
+    problems = ProblemLog(skip_bad=args.skip_bad, warn=_warn)
+    progress = not args.quiet
+    if args.dataset == "inoutdoor":
+        from adafuse.data.real.inoutdoor import InOutDoorOptions, convert_inoutdoor
+
+        options = InOutDoorOptions(
+            size=parse_size(args.size, "--size"),
+            annotation_size=parse_size(args.annotation_size, "--annotation-size"),
+            test_seq=args.test_seq, val_seq=args.val_seq, folders=args.folders,
+            depth_jet=not args.no_depth_jet, depth_scale=args.depth_scale)
+        summary = convert_inoutdoor(args.src, args.dst, options=options,
+                                    overwrite=args.overwrite, problems=problems,
+                                    progress=progress)
+    elif args.dataset == "rgbd-people":
+        from adafuse.data.real.rgbd_people import RGBDPeopleOptions, convert_rgbd_people
+
+        options = RGBDPeopleOptions(
+            rotate=args.rotate, boxes=args.boxes, swap_bytes=not args.no_swap_bytes,
+            split_seed=args.split_seed, train_per_camera=args.train_per_camera,
+            val_per_camera=args.val_per_camera, test_per_camera=args.test_per_camera)
+        summary = convert_rgbd_people(args.src, args.dst, options=options,
+                                      overwrite=args.overwrite, problems=problems,
+                                      progress=progress)
+    else:
+        from adafuse.data.real.own_data import OwnDataOptions, convert_own
+
+        mods = None if args.modalities is None else tuple(
+            m.strip() for m in args.modalities.split(",") if m.strip())
+        options = OwnDataOptions(category=args.category, depth_scale=args.depth_scale,
+                                 modalities=mods)
+        summary = convert_own(args.src, args.dst, options=options, overwrite=args.overwrite,
+                              problems=problems, progress=progress)
+    print(summary.format())
+    return 0
