@@ -62,6 +62,23 @@ def test_previous_frame_is_within_the_sequence(tiny_data):
             assert prev["frame_index"] == img["frame_index"] - 1
 
 
+def test_recorded_previous_frame_wins_across_splits(tiny_data, tmp_path):
+    # Converted real data with random splits records each frame's true predecessor, which
+    # may sit in another split; the loader must use it (for flow), not the split's order.
+    data = tmp_path / "data"
+    shutil.copytree(tiny_data, data)
+    ann = json.loads((data / "annotations.json").read_text())
+    val = [im for im in ann["images"] if im["split"] == "val"]
+    train = [im for im in ann["images"] if im["split"] == "train"]
+    val[1]["previous_image_id"] = train[0]["id"]
+    val[0]["previous_image_id"] = None
+    (data / "annotations.json").write_text(json.dumps(ann))
+    ds = DetectionDataset(root=data, split="val", modality="rgb")
+    by_id = {im["id"]: p for im, p in zip(ds.images, ds.previous, strict=True)}
+    assert by_id[val[1]["id"]]["id"] == train[0]["id"]
+    assert by_id[val[0]["id"]] is None
+
+
 def test_errors_name_the_problem(tiny_data, tmp_path):
     with pytest.raises(AdafuseError, match="no split 'bogus'"):
         DetectionDataset(root=tiny_data, split="bogus", modality="rgb")

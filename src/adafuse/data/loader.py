@@ -175,10 +175,18 @@ class DetectionDataset(Dataset):
                         f"(dataset {self.root})"
                     )
         self.images = images
-        # The previous kept frame of the same sequence (flow); all frames of a sequence are in
-        # one split, so looking among this split's frames is enough.
+        # The previous frame (for flow): ``previous_image_id`` where the dataset records it
+        # (converted real data, whose random splits take frames out of order: the previous
+        # frame may be in another split, or null at a sequence start); otherwise the previous
+        # kept frame of the same sequence in this split (synthetic data: one sequence, one
+        # split).
+        by_id = {im["id"]: im for im in data["images"]}
         self.previous: list[dict[str, Any] | None] = []
         for i, img in enumerate(images):
+            if "previous_image_id" in img:
+                pid = img["previous_image_id"]
+                self.previous.append(by_id.get(pid) if pid is not None else None)
+                continue
             prev = images[i - 1] if i > 0 else None
             same = prev is not None and prev.get("sequence") == img.get("sequence")
             self.previous.append(prev if same else None)
