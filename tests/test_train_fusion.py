@@ -148,3 +148,18 @@ def test_clear_errors(experts, tmp_path, capsys):
     rc = cli_main(["evaluate", runs["rgb"], "--data", str(data), "--out", str(out), "--quiet"])
     assert rc == 2 and "exists; pass --overwrite" in capsys.readouterr().err
     assert out.read_text() == "{}"
+
+
+def test_plot_gate_timeline(experts, tmp_path, capsys):
+    data, runs = experts
+    train_fusion(_cfg(data, runs, tmp_path / "mode", test_eval=True))
+    frames = tmp_path / "mode" / "test_frames.json"
+    png = tmp_path / "timeline.png"
+    assert cli_main(["plot", str(frames), "--out", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert cli_main(["plot", str(frames), "--out", str(png)]) == 2  # no silent overwrite
+    assert "exists; pass --overwrite" in capsys.readouterr().err
+    no_weights = tmp_path / "expert_frames.json"
+    no_weights.write_text(json.dumps([{"sequence": "s", "frame_index": 0, "frame_weights": {}}]))
+    assert cli_main(["plot", str(no_weights), "--out", str(tmp_path / "x.png")]) == 2
+    assert "no gate weights" in capsys.readouterr().err

@@ -12,9 +12,9 @@ import sys
 from adafuse import __version__
 from adafuse.core.errors import AdafuseError
 
-from . import check_data, convert, evaluate, synth, train_expert, train_fusion
+from . import check_data, convert, evaluate, plot, synth, train_expert, train_fusion
 
-COMMANDS = (synth, train_expert, train_fusion, evaluate, convert, check_data)
+COMMANDS = (synth, train_expert, train_fusion, evaluate, plot, convert, check_data)
 
 
 def build_parser() -> argparse.ArgumentParser:
