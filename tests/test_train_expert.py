@@ -66,8 +66,9 @@ def test_resume_equals_uninterrupted(tiny_data, tmp_path):
     whole = train_expert(_cfg(tiny_data, tmp_path / "a", iters=6, checkpoint_every=3))
     part = train_expert(_cfg(tiny_data, tmp_path / "b", iters=3, checkpoint_every=3))
     assert part.step == 3
-    rest = train_expert(_cfg(tiny_data, tmp_path / "b", iters=6, checkpoint_every=3),
-                        resume=True)
+    # The same folders spelt differently (trailing "/.") are the same run.
+    rest = train_expert(_cfg(f"{tiny_data}/.", f"{tmp_path / 'b'}/.", iters=6,
+                             checkpoint_every=3), resume=True)
     assert rest.step == 6
     wa, _ = load_weights(tmp_path / "a" / "model.safetensors")
     wb, _ = load_weights(tmp_path / "b" / "model.safetensors")

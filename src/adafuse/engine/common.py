@@ -18,8 +18,8 @@ from torch.utils.data import DistributedSampler
 
 from adafuse.core.errors import AdafuseError
 
-__all__ = ["CsvLog", "StepBatches", "resolve_device", "setup_distributed", "step_seed",
-           "write_json"]
+__all__ = ["CsvLog", "StepBatches", "check_resume", "resolve_device", "setup_distributed",
+           "step_seed", "write_json"]
 
 
 def resolve_device(name: str, local_rank: int = 0) -> torch.device:
@@ -117,3 +117,26 @@ def write_json(path: Path, obj: Any) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
     os.replace(tmp, path)
+
+
+def _normalise(key: str, value: Any, path_keys: set[str]) -> Any:
+    if key not in path_keys or value is None:
+        return value
+    if isinstance(value, list | tuple):
+        return [os.path.realpath(str(v)) for v in value]
+    return os.path.realpath(str(value))
+
+
+def check_resume(saved: dict[str, Any], current: dict[str, Any], *, resumable: set[str],
+                 path_keys: set[str], path: Path) -> None:
+    """Refuse to resume a checkpoint whose settings differ from ``current`` (except the keys
+    in ``resumable``); keys in ``path_keys`` compare as resolved paths, so ``data`` and
+    ``./data`` are the same dataset."""
+    from adafuse.core.errors import AdafuseError
+
+    current = json.loads(json.dumps(current))  # tuples compare as the saved lists
+    diff = [k for k in current if k not in resumable
+            and _normalise(k, saved.get(k), path_keys) != _normalise(k, current[k], path_keys)]
+    if diff:
+        details = ", ".join(f"{k}: {saved.get(k)!r} -> {current[k]!r}" for k in diff)
+        raise AdafuseError(f"{path}: cannot --resume with different settings ({details})")

@@ -56,6 +56,7 @@ from adafuse.engine.checkpoint import (
 from adafuse.engine.common import (
     CsvLog,
     StepBatches,
+    check_resume,
     resolve_device,
     setup_distributed,
     step_seed,
@@ -335,14 +336,6 @@ LOG_FIELDS = ("step", "epoch", "lr", "loss", "cls_loss", "box_loss", "fg_fractio
               "images_per_s", "val_ap")
 
 
-def _check_resume(saved: dict[str, Any], cfg: TrainExpertConfig, path: Path) -> None:
-    current = json.loads(json.dumps(cfg.to_dict()))  # tuples compare as the saved lists
-    diff = [k for k in current if k not in _RESUMABLE_KEYS and saved.get(k) != current[k]]
-    if diff:
-        details = ", ".join(f"{k}: {saved.get(k)!r} -> {current[k]!r}" for k in diff)
-        raise AdafuseError(f"{path}: cannot --resume with different settings ({details})")
-
-
 def train_expert(cfg: TrainExpertConfig, *, resume: bool = False) -> TrainResult:
     """Run (or continue) stage-1 training of one expert; see the module docstring."""
     device0 = resolve_device(cfg.device, int(os.environ.get("LOCAL_RANK", "0")))
@@ -388,7 +381,8 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
     start = 0
     if resume:
         ckpt = load_checkpoint(ckpt_path)
-        _check_resume(ckpt.config, cfg, ckpt_path)
+        check_resume(ckpt.config, cfg.to_dict(), resumable=_RESUMABLE_KEYS,
+                     path_keys={"data", "out"}, path=ckpt_path)
         try:
             model.load_state_dict(ckpt.model)
             optimizer.load_state_dict(ckpt.optimizer)

@@ -57,6 +57,7 @@ from adafuse.engine.checkpoint import (
 from adafuse.engine.common import (
     CsvLog,
     StepBatches,
+    check_resume,
     resolve_device,
     setup_distributed,
     step_seed,
@@ -271,16 +272,6 @@ def frames_report(res: MethodResults) -> list[dict[str, Any]]:
     return out
 
 
-def _check_resume(saved: dict[str, Any], cfg: TrainFusionConfig, path: Path) -> None:
-    import json
-
-    current = json.loads(json.dumps(cfg.to_dict()))
-    diff = [k for k in current if k not in _RESUMABLE_KEYS and saved.get(k) != current[k]]
-    if diff:
-        details = ", ".join(f"{k}: {saved.get(k)!r} -> {current[k]!r}" for k in diff)
-        raise AdafuseError(f"{path}: cannot --resume with different settings ({details})")
-
-
 def train_fusion(cfg: TrainFusionConfig, *, resume: bool = False) -> TrainFusionResult:
     """Run (or continue) stage-2 training; see the module docstring."""
     device = resolve_device(cfg.device, int(os.environ.get("LOCAL_RANK", "0")))
@@ -339,7 +330,8 @@ def _train(cfg: TrainFusionConfig, resume: bool, device: torch.device, rank: int
     start = 0
     if resume:
         ckpt = load_checkpoint(ckpt_path)
-        _check_resume(ckpt.config, cfg, ckpt_path)
+        check_resume(ckpt.config, cfg.to_dict(), resumable=_RESUMABLE_KEYS,
+                     path_keys={"data", "out", "experts"}, path=ckpt_path)
         try:
             head.load_state_dict(ckpt.model)
             optimizer.load_state_dict(ckpt.optimizer)
