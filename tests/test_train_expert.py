@@ -11,7 +11,12 @@ from adafuse.cli import main as cli_main
 from adafuse.core.errors import AdafuseError
 from adafuse.data.loader import DetectionDataset, collate_samples
 from adafuse.engine.checkpoint import load_checkpoint, load_weights, save_checkpoint
-from adafuse.engine.simple_eval import ImageResult, average_precision, evaluate_by_condition
+from adafuse.engine.simple_eval import (
+    ImageResult,
+    average_precision,
+    equal_error_rate,
+    evaluate_by_condition,
+)
 from adafuse.engine.train_expert import (
     build_proposals,
     build_train_config,
@@ -194,6 +199,22 @@ def test_simple_ap_matching_rules():
                                [False, False])])
     assert r.ap == pytest.approx(0.25)
     assert np.isnan(average_precision([_im([], [], [], [])]).ap)
+
+
+def test_equal_error_rate_by_hand():
+    # TP TP FP TP FP FP with 4 people: recall .25 .5 .5 .75 .75 .75, precision 1 1 2/3 .75 .6
+    # .5; precision - recall goes from 1/6 to 0 between the 3rd and 4th detection -> 0.75.
+    prec = np.array([1, 1, 2 / 3, 0.75, 0.6, 0.5])
+    rec = np.array([0.25, 0.5, 0.5, 0.75, 0.75, 0.75])
+    assert equal_error_rate(prec, rec) == pytest.approx(0.75)
+    # A crossing between points is interpolated: diff 0.2 -> -0.2 halfway, P = (0.6+0.4)/2.
+    assert equal_error_rate(np.array([0.6, 0.4]), np.array([0.4, 0.6])) == pytest.approx(0.5)
+    assert np.isnan(equal_error_rate(np.array([1.0, 0.9]), np.array([0.1, 0.2])))
+    gt = [[0, 0, 10, 20], [30, 0, 40, 20]]
+    r = average_precision([_im([[0, 0, 10, 20], [50, 0, 60, 20]], [0.9, 0.8], gt,
+                               [False, False])])
+    # precision 1, 0.5; recall 0.5, 0.5 -> they meet at the second detection: EER 0.5.
+    assert r.eer == pytest.approx(0.5)
 
 
 def test_ap_per_condition_and_far_people():

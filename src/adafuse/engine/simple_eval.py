@@ -25,6 +25,7 @@ __all__ = [
     "APResult",
     "ImageResult",
     "average_precision",
+    "equal_error_rate",
     "evaluate_by_condition",
     "iou_matrix",
 ]
@@ -62,6 +63,8 @@ class APResult:
     true_positives: int
     false_positives: int
     num_images: int
+    # Where precision equals recall along the curve (NaN if they never cross).
+    eer: float = math.nan
 
     def as_dict(self) -> dict[str, float | int]:
         return asdict(self)
@@ -110,6 +113,7 @@ def average_precision(images: Sequence[ImageResult], iou_threshold: float = 0.6)
             flags.append(0)
     tp = np.cumsum(np.asarray(flags, np.float64) == 1)
     fp = np.cumsum(np.asarray(flags, np.float64) == 0)
+    eer = math.nan
     if num_gt == 0:
         ap = recall = math.nan
     elif not flags:
@@ -123,6 +127,7 @@ def average_precision(images: Sequence[ImageResult], iou_threshold: float = 0.6)
         steps = np.where(mrec[1:] != mrec[:-1])[0]
         ap = float(np.sum((mrec[steps + 1] - mrec[steps]) * mpre[steps + 1]))
         recall = float(rec[-1])
+        eer = equal_error_rate(prec, rec)
     return APResult(
         ap=float(ap),
         recall=float(recall),
@@ -131,7 +136,25 @@ def average_precision(images: Sequence[ImageResult], iou_threshold: float = 0.6)
         true_positives=int(tp[-1]) if flags else 0,
         false_positives=int(fp[-1]) if flags else 0,
         num_images=len(images),
+        eer=eer,
     )
+
+
+def equal_error_rate(precision: np.ndarray, recall: np.ndarray) -> float:
+    """The value where precision equals recall, walking the curve in decreasing score order:
+    linear interpolation between the two consecutive points where precision - recall changes
+    sign (the paper's EER). NaN if the curve never reaches precision <= recall."""
+    diff = np.asarray(precision, np.float64) - np.asarray(recall, np.float64)
+    if diff.size == 0:
+        return math.nan
+    if diff[0] <= 0:
+        return float(precision[0] if diff[0] == 0 else math.nan)
+    cross = np.where((diff[:-1] > 0) & (diff[1:] <= 0))[0]
+    if cross.size == 0:
+        return math.nan
+    k = int(cross[0])
+    t = diff[k] / (diff[k] - diff[k + 1])
+    return float(precision[k] + t * (precision[k + 1] - precision[k]))
 
 
 def _far_only(im: ImageResult, min_distance_m: float) -> ImageResult:
