@@ -209,20 +209,23 @@ def evaluate_runs(
 
 
 def format_report(report: dict[str, Any], iou: float = 0.6) -> str:
-    """A table: one row per method, AP per subset (percent)."""
+    """A table: one row per method; AP per subset, then recall and EER over all frames
+    (percent)."""
     methods = report["methods"]
     if not methods:
         return "(no methods)"
     subsets = list(next(iter(methods.values()))[f"iou_{iou}"])
     width = max(len(n) for n in methods) + 2
+
+    def pct(x: float | None) -> str:
+        return "n/a" if x is None or math.isnan(x) else f"{100 * x:.1f}"
+
     lines = [f"AP at IoU {iou} (percent), {report['split']} split, {report['frames']} frames"
              + (f", sensors dropped: {report['drops']}" if report["drops"] else ""),
-             "method".ljust(width) + "".join(f"{s[:13]:>14s}" for s in subsets)]
+             "method".ljust(width) + "".join(f"{s[:13]:>14s}" for s in subsets)
+             + f"{'recall':>9s}{'EER':>7s}"]
     for name, entry in methods.items():
-        cells = []
-        for s in subsets:
-            ap = entry[f"iou_{iou}"][s]["ap"]
-            cells.append(f"{'n/a' if ap is None or math.isnan(ap) else f'{100 * ap:.1f}':>14s}")
-        lines.append(name.ljust(width) + "".join(cells))
+        table = entry[f"iou_{iou}"]
+        lines.append(name.ljust(width) + "".join(f"{pct(table[s]['ap']):>14s}" for s in subsets)
+                     + f"{pct(table['all']['recall']):>9s}{pct(table['all']['eer']):>7s}")
     return "\n".join(lines)
-
