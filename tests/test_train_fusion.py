@@ -163,3 +163,25 @@ def test_plot_gate_timeline(experts, tmp_path, capsys):
     no_weights.write_text(json.dumps([{"sequence": "s", "frame_index": 0, "frame_weights": {}}]))
     assert cli_main(["plot", str(no_weights), "--out", str(tmp_path / "x.png")]) == 2
     assert "no gate weights" in capsys.readouterr().err
+
+
+def test_pruned_one_pass_detections_equal_the_detectors_own(experts, tmp_path):
+    from adafuse.data.multimodal import MultiModalDataset
+    from adafuse.engine.experts_io import load_expert_run, shared_proposals
+    from adafuse.engine.fused_eval import detect_all
+    from adafuse.engine.train_fusion import build_fused_detector
+
+    data, runs = experts
+    loaded = [load_expert_run(runs[m]) for m in ("rgb", "depth")]
+    det = build_fused_detector("mode", loaded).eval()
+    ds = MultiModalDataset(root=data, split="test", modalities=["rgb", "depth"])
+    props = shared_proposals(loaded, ds[0].size[0])
+    # A high threshold so that pruning drops regions; detections must not change.
+    res = detect_all(ds, props, fused={"mode": det}, device=torch.device("cpu"),
+                     score_threshold=0.45)["mode"]
+    for i, frame in enumerate(res.frames):
+        s = ds[i]
+        ref = det.detect([x[None] for x in s.images], [props(s.size)], image_sizes=[s.size],
+                         score_threshold=0.45)[0]
+        assert np.allclose(frame.result.det_scores, ref.scores.numpy(), atol=1e-6)
+        assert np.allclose(frame.result.det_boxes, ref.boxes.numpy(), atol=1e-4)

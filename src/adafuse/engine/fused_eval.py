@@ -9,6 +9,9 @@ bool`` over the dataset's modalities; experts whose sensor is missing still run 
 is simply not used). A method that cannot work without the missing sensor (that expert alone,
 late fusion, boxes taken from that expert) gets no detections on the frame, so every method's
 AP is over the same frames and people; ``skipped`` counts those frames.
+
+Per-frame weights are the mean over the frame's detections; with none, over the regions some
+present expert scores above the threshold (the candidates), NaN if there are none.
 """
 
 from __future__ import annotations
@@ -28,7 +31,10 @@ from adafuse.ops import SlidingWindowProposals
 from adafuse.ops.boxes import postprocess_detections
 from adafuse.ops.sampling import PERSON
 
-__all__ = ["FrameRecord", "MethodResults", "detect_all"]
+__all__ = ["SCORE_THRESHOLD", "FrameRecord", "MethodResults", "detect_all"]
+
+# Detections keep regions scoring above this (Fast R-CNN's test setting).
+SCORE_THRESHOLD = 0.05
 
 
 @dataclass
@@ -79,6 +85,7 @@ def detect_all(
     present_fn: Callable[[int, MultiModalSample], Sequence[bool]] | None = None,
     max_images: int | None = None,
     progress: bool = False,
+    score_threshold: float = SCORE_THRESHOLD,
 ) -> dict[str, MethodResults]:
     """Detections of every method on (evenly spaced ``max_images`` frames of) ``dataset``.
 
@@ -139,14 +146,29 @@ def detect_all(
                 continue
             out = outputs[mod]
             det = postprocess_detections(e.person_boxes(out.box_deltas, regions),
-                                         out.class_probs[:, PERSON], sample.size)
+                                         out.class_probs[:, PERSON], sample.size,
+                                         score_threshold)
             record(name, (mod,), det.boxes, det.scores, torch.zeros((len(det), 0)),
                    torch.zeros(0))
         for name, fd in fused.items():
             m = fd.num_experts
             present = torch.tensor([available[k] for k in fd.modalities], device=device)
+            outs, regs = [outputs[k] for k in fd.modalities], regions
+            if fd.method != "late" and present.any():
+                # Exact pruning: a convex combination of the present experts' probabilities
+                # cannot exceed their maximum, so regions where every present expert is at or
+                # below the score threshold cannot become detections. Skips most of the
+                # gate's work (it reads ~36k regions' features per frame otherwise).
+                best = torch.stack([o.class_probs[:, PERSON] for o, p in
+                                    zip(outs, present, strict=True) if p]).amax(0)
+                keep = best > score_threshold
+                if not bool(keep.any()):
+                    record(name, fd.modalities, *empty, torch.zeros((0, m)),
+                           torch.full((m,), float("nan")))
+                    continue
+                outs, regs = [o.select(keep) for o in outs], [regions[0][keep]]
             try:
-                out = fd.fuse([outputs[k] for k in fd.modalities], regions, present)
+                out = fd.fuse(outs, regs, present)
             except MissingSensorError as exc:
                 # Counted as a frame without detections, so AP stays over the same frames.
                 results[name].skipped += 1
@@ -154,6 +176,6 @@ def detect_all(
                 record(name, fd.modalities, *empty, torch.zeros((0, m)),
                        torch.full((m,), float("nan")))
                 continue
-            d = detections_from_output(out, sample.size, [sample.size])[0]
+            d = detections_from_output(out, sample.size, [sample.size], score_threshold)[0]
             record(name, fd.modalities, d.boxes, d.scores, d.weights, d.frame_weights)
     return results

@@ -56,6 +56,14 @@ class ExpertOutput:
         """Split a per-region tensor (R, ...) into one tensor per image."""
         return torch.split(tensor, list(self.regions_per_image))
 
+    def select(self, keep: Tensor) -> ExpertOutput:
+        """The rows ``keep`` (a (R,) bool mask) of a single image's outputs."""
+        if len(self.regions_per_image) != 1:
+            raise ValueError("select works on the outputs of one image")
+        return ExpertOutput(features=self.features[keep], class_logits=self.class_logits[keep],
+                            class_probs=self.class_probs[keep], box_deltas=self.box_deltas[keep],
+                            regions_per_image=(int(keep.sum()),))
+
 
 class FastRCNNExpert(nn.Module):
     """Backbone + `FastRCNNHead`: scores and regresses region proposals of one modality.
