@@ -384,10 +384,12 @@ def _train(cfg: TrainFusionConfig, resume: bool, device: torch.device, rank: int
 
 def mean_weights_by_condition(res: MethodResults) -> dict[str, dict[str, float]]:
     """Mean per-frame expert weight per condition label and over all frames (``all``), over
-    the frames that have one (not those where the method had no input)."""
+    the frames where every sensor was present (a missing sensor's weight is 0 by
+    construction and would say nothing about the gate's choice)."""
     groups: dict[str, list[np.ndarray]] = {}
     for f in res.frames:
-        if f.frame_weights.size and not np.isnan(f.frame_weights).any():
+        if (f.frame_weights.size and all(f.present)
+                and not np.isnan(f.frame_weights).any()):
             groups.setdefault(f.condition, []).append(f.frame_weights)
             groups.setdefault("all", []).append(f.frame_weights)
     return {c: dict(zip(res.modalities, map(float, np.mean(ws, axis=0)), strict=True))
