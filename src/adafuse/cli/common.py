@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-__all__ = ["HelpFormatter", "non_negative_int", "positive_float", "positive_int"]
+__all__ = ["HelpFormatter", "add_run_options", "non_negative_int", "positive_float",
+           "positive_int"]
 
 
 def positive_float(text: str) -> float:
@@ -45,3 +46,27 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         if action.default is None or action.default is False or "default" in (action.help or ""):
             return action.help
         return super()._get_help_string(action)
+
+
+def add_run_options(p: argparse.ArgumentParser) -> None:
+    """The options both training stages share: seed, resume, device, the periodic work
+    (validation, checkpoints, log rows), data workers, evaluation size, progress."""
+    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from RUN_DIR/checkpoint.safetensors (same settings; --iters "
+                   "may grow)")
+    p.add_argument("--device", default="auto",
+                   help="auto (CUDA if available, else CPU), cpu, cuda or cuda:N")
+    p.add_argument("--val-every", type=non_negative_int, default=500,
+                   help="steps between AP evaluations on the val split (0: only at the end)")
+    p.add_argument("--checkpoint-every", type=positive_int, default=500,
+                   help="steps between checkpoints (one is always written at the end)")
+    p.add_argument("--log-every", type=positive_int, default=20,
+                   help="steps averaged per log.csv row")
+    p.add_argument("--workers", type=non_negative_int, default=1,
+                   help="data-loading worker processes (0: load in the training process)")
+    p.add_argument("--max-eval-images", type=positive_int, default=None,
+                   help="evaluate on at most this many evenly spaced frames (default: all)")
+    p.add_argument("--no-test-eval", action="store_true",
+                   help="skip the test-split evaluation at the end")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")

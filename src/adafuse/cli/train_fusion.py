@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from .common import HelpFormatter, non_negative_int, positive_float, positive_int
+from .common import HelpFormatter, add_run_options, positive_float, positive_int
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -52,25 +52,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--hard-negative-fraction", type=float, default=0.5,
                    help="fraction of background regions chosen as the highest-scoring (mean "
                    "of the experts) of a random pool")
-    p.add_argument("--seed", type=non_negative_int, default=0, help="random seed")
-    p.add_argument("--resume", action="store_true",
-                   help="continue from RUN_DIR/checkpoint.safetensors (same settings; --iters "
-                   "may grow)")
-    p.add_argument("--device", default="auto",
-                   help="auto (CUDA if available, else CPU), cpu, cuda or cuda:N")
-    p.add_argument("--val-every", type=non_negative_int, default=500,
-                   help="steps between AP evaluations on the val split (0: only at the end)")
-    p.add_argument("--checkpoint-every", type=positive_int, default=500,
-                   help="steps between checkpoints (one is always written at the end)")
-    p.add_argument("--log-every", type=positive_int, default=20,
-                   help="steps averaged per log.csv row")
-    p.add_argument("--workers", type=non_negative_int, default=1,
-                   help="data-loading worker processes (0: load in the training process)")
-    p.add_argument("--max-eval-images", type=positive_int, default=None,
-                   help="evaluate on at most this many evenly spaced frames (default: all)")
-    p.add_argument("--no-test-eval", action="store_true",
-                   help="skip the test-split evaluation at the end")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_run_options(p)
     p.set_defaults(func=run)
 
 
