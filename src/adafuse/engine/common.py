@@ -18,8 +18,8 @@ from torch.utils.data import DistributedSampler
 
 from adafuse.core.errors import AdafuseError
 
-__all__ = ["CsvLog", "StepBatches", "check_resume", "resolve_device", "setup_distributed",
-           "step_seed", "write_json"]
+__all__ = ["CsvLog", "StepBatches", "check_resume", "resolve_device", "run_distributed",
+           "setup_distributed", "step_seed", "write_json"]
 
 
 def resolve_device(name: str, local_rank: int = 0) -> torch.device:
@@ -140,3 +140,16 @@ def check_resume(saved: dict[str, Any], current: dict[str, Any], *, resumable: s
     if diff:
         details = ", ".join(f"{k}: {saved.get(k)!r} -> {current[k]!r}" for k in diff)
         raise AdafuseError(f"{path}: cannot --resume with different settings ({details})")
+
+
+def run_distributed(train: Any, cfg: Any, resume: bool) -> Any:
+    """Call ``train(cfg, resume, device, rank, world)`` with the device of ``cfg.device`` (the
+    local rank's GPU under torchrun) and the process group set up, and torn down again if
+    this call created it."""
+    device = resolve_device(cfg.device, int(os.environ.get("LOCAL_RANK", "0")))
+    rank, world, created_group = setup_distributed(device)
+    try:
+        return train(cfg, resume, device, rank, world)
+    finally:
+        if created_group:
+            dist.destroy_process_group()

@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import platform
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -57,8 +56,7 @@ from adafuse.engine.common import (
     CsvLog,
     StepBatches,
     check_resume,
-    resolve_device,
-    setup_distributed,
+    run_distributed,
     step_seed,
     write_json,
 )
@@ -77,7 +75,6 @@ __all__ = [
     "config_from_run",
     "detect_dataset",
     "evaluate_expert",
-    "resolve_device",
     "train_expert",
     "training_step",
 ]
@@ -338,13 +335,7 @@ LOG_FIELDS = ("step", "epoch", "lr", "loss", "cls_loss", "box_loss", "fg_fractio
 
 def train_expert(cfg: TrainExpertConfig, *, resume: bool = False) -> TrainResult:
     """Run (or continue) stage-1 training of one expert; see the module docstring."""
-    device0 = resolve_device(cfg.device, int(os.environ.get("LOCAL_RANK", "0")))
-    rank, world, created_group = setup_distributed(device0)
-    try:
-        return _train(cfg, resume, device0, rank, world)
-    finally:
-        if created_group:
-            dist.destroy_process_group()
+    return run_distributed(_train, cfg, resume)
 
 
 def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int,

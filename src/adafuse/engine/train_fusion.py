@@ -28,7 +28,6 @@ gate weight per modality).
 from __future__ import annotations
 
 import math
-import os
 import platform
 import time
 from dataclasses import asdict, dataclass, field
@@ -58,8 +57,7 @@ from adafuse.engine.common import (
     CsvLog,
     StepBatches,
     check_resume,
-    resolve_device,
-    setup_distributed,
+    run_distributed,
     step_seed,
     write_json,
 )
@@ -274,13 +272,7 @@ def frames_report(res: MethodResults) -> list[dict[str, Any]]:
 
 def train_fusion(cfg: TrainFusionConfig, *, resume: bool = False) -> TrainFusionResult:
     """Run (or continue) stage-2 training; see the module docstring."""
-    device = resolve_device(cfg.device, int(os.environ.get("LOCAL_RANK", "0")))
-    rank, world, created_group = setup_distributed(device)
-    try:
-        return _train(cfg, resume, device, rank, world)
-    finally:
-        if created_group:
-            dist.destroy_process_group()
+    return run_distributed(_train, cfg, resume)
 
 
 def _train(cfg: TrainFusionConfig, resume: bool, device: torch.device, rank: int,
