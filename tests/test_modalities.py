@@ -26,13 +26,14 @@ def _ctx(root, index=0, tmp_path=None):
     return FrameContext(root=root, image=image, previous=None, flow_cache=cache)
 
 
-@pytest.mark.parametrize("name", ["rgb", "depth", "flow", "rgb+depth"])
-def test_encoders_shapes_and_dtypes(tiny_data, tmp_path, name):
+@pytest.mark.parametrize("name,channels", [("rgb", 3), ("depth", 3), ("flow", 3),
+                                           ("rgb+depth", 6), ("rgb+depth+flow", 9)])
+def test_encoders_shapes_and_dtypes(tiny_data, tmp_path, name, channels):
     mod = get_modality(name)
     out = mod.encode(_ctx(tiny_data, 0, tmp_path))
     assert out.dtype == np.uint8
     assert out.shape == (120, 160, mod.channels)
-    assert mod.channels == (6 if name == "rgb+depth" else 3)
+    assert mod.channels == channels
 
 
 def test_depth_encoding_is_fixed_range_jet_with_missing_black(tiny_data):
@@ -51,6 +52,13 @@ def test_rgb_depth_stacks_both(tiny_data):
     both = MODALITIES["rgb+depth"].encode(ctx)
     np.testing.assert_array_equal(both[..., :3], MODALITIES["rgb"].encode(ctx))
     np.testing.assert_array_equal(both[..., 3:], MODALITIES["depth"].encode(ctx))
+
+
+def test_rgb_depth_flow_stacks_all_three(tiny_data, tmp_path):
+    ctx = _ctx(tiny_data, 1, tmp_path)
+    three = MODALITIES["rgb+depth+flow"].encode(ctx)
+    np.testing.assert_array_equal(three[..., :6], MODALITIES["rgb+depth"].encode(ctx))
+    np.testing.assert_array_equal(three[..., 6:], MODALITIES["flow"].encode(ctx))
 
 
 def test_pixel_means_per_three_channel_group():

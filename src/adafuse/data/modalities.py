@@ -14,6 +14,7 @@ Encodings (docs/dataset.md, "Modality inputs"):
 * ``flow``: optical flow from the previous frame of the sequence, see `adafuse.data.flow`
   (channels u, v, magnitude; zero flow (128, 128, 0) on a sequence's first frame; cached).
 * ``rgb+depth``: the two stacked, 6 channels (BGR then jet BGR) for channel (early) fusion.
+* ``rgb+depth+flow``: those six, then the flow channels: channel fusion of RGB-D-OF (9).
 """
 
 from __future__ import annotations
@@ -149,11 +150,18 @@ def encode_rgb_depth(ctx: FrameContext) -> np.ndarray:
     return np.concatenate((rgb, depth), axis=2)
 
 
+def encode_rgb_depth_flow(ctx: FrameContext) -> np.ndarray:
+    """(H, W, 9) uint8: `encode_rgb_depth`'s six channels, then encoded flow (channels 6-8)."""
+    return np.concatenate((encode_rgb_depth(ctx), encode_flow_frame(ctx)), axis=2)
+
+
 MODALITIES: dict[str, Modality] = {
     "rgb": Modality(encode=encode_rgb, sources=("rgb",)),
     "depth": Modality(encode=encode_depth, sources=("depth",)),
     "flow": Modality(encode=encode_flow_frame, sources=("rgb",), needs_flow=True),
     "rgb+depth": Modality(encode=encode_rgb_depth, sources=("rgb", "depth"), channels=6),
+    "rgb+depth+flow": Modality(encode=encode_rgb_depth_flow, sources=("rgb", "depth"),
+                               channels=9, needs_flow=True),
 }
 
 
