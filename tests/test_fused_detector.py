@@ -33,7 +33,7 @@ def _fake_output(probs: list[float], deltas: torch.Tensor | None = None) -> Expe
     """One region whose person probability is given; features constant."""
     r = len(probs)
     p = torch.tensor(probs)
-    return ExpertOutput(features=torch.ones(r, 64, 6, 6),
+    return ExpertOutput(distinct_features=torch.ones(r, 64, 6, 6),
                         class_logits=torch.stack((torch.log1p(-p), torch.log(p)), 1),
                         class_probs=torch.stack((1 - p, p), 1),
                         box_deltas=deltas if deltas is not None else torch.zeros(r, 8),

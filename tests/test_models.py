@@ -155,6 +155,35 @@ def test_roi_pooling_reads_the_region_at_one_sixteenth():
     assert pooled[0].max() == 7.0 and pooled[1].max() == 0.0
 
 
+@pytest.mark.parametrize("arch", ["cifarnet", "googlenet-xxs"])
+def test_distinct_roi_path_gives_the_same_numbers(arch):
+    # Many windows, with exact duplicates, half-pixel cases (x * 1/16 = k + 0.5 rounds up, as
+    # torchvision's std::round does, not to even) and boxes on two images.
+    torch.manual_seed(0)
+    model = build_expert(arch).eval()
+    images = torch.randn(2, 3, 96, 128) * 50
+    xy = torch.rand(3000, 2) * torch.tensor([100.0, 70.0])
+    wh = torch.rand(3000, 2) * 40 + 4
+    boxes = torch.cat((xy, xy + wh), 1).clamp(max=127)
+    boxes[:8] = torch.tensor([8.0, 24.0, 40.0, 56.0])  # duplicates; 8/16 = 0.5, 24/16 = 1.5
+    per_image = [boxes[:1700], boxes[1700:]]
+    with torch.no_grad():
+        fast = model(images, per_image)
+        assert fast.feature_rows is not None, "the distinct path should run on 3000 regions"
+        assert len(fast.distinct_features) < 3000
+        model.head.DEDUP_MIN_REGIONS = 10**9
+        slow = model(images, per_image)
+    assert slow.feature_rows is None
+    assert torch.equal(fast.features, slow.features)
+    assert torch.equal(fast.class_logits, slow.class_logits)
+    assert torch.equal(fast.box_deltas, slow.box_deltas)
+    single = model(images[:1], [boxes[:2500]])
+    keep = torch.zeros(2500, dtype=torch.bool)
+    keep[::7] = True
+    torch.testing.assert_close(single.select(keep).features, single.features[keep], rtol=0,
+                               atol=0)
+
+
 def test_wrong_input_channels_raise():
     model = build_expert("cifarnet", in_channels=6)
     with pytest.raises(ValueError, match="6"):

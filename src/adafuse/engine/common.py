@@ -19,7 +19,7 @@ from torch.utils.data import DistributedSampler
 from adafuse.core.errors import AdafuseError
 
 __all__ = ["CsvLog", "StepBatches", "check_resume", "resolve_device", "run_distributed",
-           "setup_distributed", "step_seed", "write_json"]
+           "settings_diff", "setup_distributed", "step_seed", "write_json"]
 
 
 def resolve_device(name: str, local_rank: int = 0) -> torch.device:
@@ -127,16 +127,20 @@ def _normalise(key: str, value: Any, path_keys: set[str]) -> Any:
     return os.path.realpath(str(value))
 
 
+def settings_diff(saved: dict[str, Any], current: dict[str, Any], *, ignore: set[str],
+                  path_keys: set[str]) -> list[str]:
+    """The keys of ``current`` (except ``ignore``) whose value differs from ``saved``'s; keys
+    in ``path_keys`` compare as resolved paths, so ``data`` and ``./data`` are the same."""
+    current = json.loads(json.dumps(current))  # tuples compare as the saved lists
+    return [k for k in current if k not in ignore
+            and _normalise(k, saved.get(k), path_keys) != _normalise(k, current[k], path_keys)]
+
+
 def check_resume(saved: dict[str, Any], current: dict[str, Any], *, resumable: set[str],
                  path_keys: set[str], path: Path) -> None:
     """Refuse to resume a checkpoint whose settings differ from ``current`` (except the keys
-    in ``resumable``); keys in ``path_keys`` compare as resolved paths, so ``data`` and
-    ``./data`` are the same dataset."""
-    from adafuse.core.errors import AdafuseError
-
-    current = json.loads(json.dumps(current))  # tuples compare as the saved lists
-    diff = [k for k in current if k not in resumable
-            and _normalise(k, saved.get(k), path_keys) != _normalise(k, current[k], path_keys)]
+    in ``resumable``), paths compared resolved (`settings_diff`)."""
+    diff = settings_diff(saved, current, ignore=resumable, path_keys=path_keys)
     if diff:
         details = ", ".join(f"{k}: {saved.get(k)!r} -> {current[k]!r}" for k in diff)
         raise AdafuseError(f"{path}: cannot --resume with different settings ({details})")

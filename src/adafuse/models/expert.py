@@ -38,19 +38,28 @@ class ExpertOutput:
     """Per-region outputs of an expert; rows follow the proposals, image after image.
 
     Attributes:
-        features: (R, C, 6, 6) the gating network's input for each region (CifarNet: RoI-pooled
-            conv3 maps, C = 64; GoogLeNet-xxs: 1x1/128 conv maps after RoI pooling, C = 128).
+        distinct_features: the gating network's input maps (CifarNet: RoI-pooled conv3 maps,
+            C = 64; GoogLeNet-xxs: 1x1/128 conv maps after RoI pooling, C = 128): (R, C, 6, 6)
+            one per region, or with ``feature_rows`` (U, C, 6, 6) one per distinct RoI.
         class_logits: (R, 2).
         class_probs: (R, 2) softmax of the logits; column 1 is the person probability.
         box_deltas: (R, 8) class-specific `BoxCoder` deltas, columns 4:8 for person.
         regions_per_image: number of regions of each image (sums to R), to split the rows.
     """
 
-    features: Tensor
+    distinct_features: Tensor
     class_logits: Tensor
     class_probs: Tensor
     box_deltas: Tensor
     regions_per_image: tuple[int, ...]
+    feature_rows: Tensor | None = None  # (R,) row of distinct_features for each region
+
+    @property
+    def features(self) -> Tensor:
+        """(R, C, 6, 6): each region's maps."""
+        if self.feature_rows is None:
+            return self.distinct_features
+        return self.distinct_features[self.feature_rows]
 
     def split(self, tensor: Tensor) -> tuple[Tensor, ...]:
         """Split a per-region tensor (R, ...) into one tensor per image."""
@@ -60,9 +69,13 @@ class ExpertOutput:
         """The rows ``keep`` (a (R,) bool mask) of a single image's outputs."""
         if len(self.regions_per_image) != 1:
             raise ValueError("select works on the outputs of one image")
-        return ExpertOutput(features=self.features[keep], class_logits=self.class_logits[keep],
-                            class_probs=self.class_probs[keep], box_deltas=self.box_deltas[keep],
-                            regions_per_image=(int(keep.sum()),))
+        rows = None if self.feature_rows is None else self.feature_rows[keep]
+        return ExpertOutput(
+            distinct_features=self.distinct_features if rows is not None
+            else self.distinct_features[keep],
+            class_logits=self.class_logits[keep], class_probs=self.class_probs[keep],
+            box_deltas=self.box_deltas[keep], regions_per_image=(int(keep.sum()),),
+            feature_rows=rows)
 
 
 class FastRCNNExpert(nn.Module):
@@ -130,7 +143,8 @@ class FastRCNNExpert(nn.Module):
         """The head part of `forward`: regions of a (B, C, H/s, W/s) backbone feature map."""
         out = self.head(feature_map, proposals)
         return ExpertOutput(
-            features=out.features,
+            distinct_features=out.features,
+            feature_rows=out.feature_rows,
             class_logits=out.class_logits,
             class_probs=torch.softmax(out.class_logits, dim=1),
             box_deltas=out.box_deltas,

@@ -24,14 +24,18 @@ class HeadOutput:
 
     Attributes:
         features: (R, C, P, P) the maps the gating network reads: the RoI-pooled maps, or the
-            1x1-conv maps after pooling when the head has ``conv_channels``.
+            1x1-conv maps after pooling when the head has ``conv_channels``; with
+            ``feature_rows`` set, (U, C, P, P) maps of the U distinct RoIs instead.
         class_logits: (R, num_classes).
         box_deltas: (R, 4 * num_classes).
+        feature_rows: (R,) int64 or None: region r's maps are ``features[feature_rows[r]]``
+            (kept unexpanded: copying 24k regions' maps costs more than pooling them).
     """
 
     features: Tensor
     class_logits: Tensor
     box_deltas: Tensor
+    feature_rows: Tensor | None = None
 
 
 class FastRCNNHead(nn.Module):
@@ -128,12 +132,60 @@ class FastRCNNHead(nn.Module):
             raise ValueError(
                 f"got {len(boxes)} box tensors for a batch of {feature_map.shape[0]} images"
             )
+        if not self.training and sum(len(b) for b in boxes) > self.DEDUP_MIN_REGIONS:
+            return self._forward_distinct(feature_map, boxes)
         features = self.conv(self.pool(feature_map, boxes))
         hidden = self.fc(features)
         return HeadOutput(
             features=features,
             class_logits=self.cls_score(hidden),
             box_deltas=self.bbox_pred(hidden),
+        )
+
+    # Dense sliding windows map onto few distinct feature-map cells (24k windows of a 320x240
+    # image are 3k distinct RoIs at 1/16; 36k of a 640x480 image 10k), and RoI max pooling is
+    # the CPU's bottleneck; below this many regions deduplicating does not pay.
+    DEDUP_MIN_REGIONS = 2048
+
+    def quantized_rois(self, boxes: Sequence[Tensor]) -> Tensor:
+        """(sum R_i, 5) int64: image index and the box corners rounded onto the feature map
+        exactly as `torchvision.ops.roi_pool` rounds them (half away from zero of
+        ``coordinate * spatial_scale`` in float32), so that equal rows pool identically."""
+        rows = []
+        scale = torch.tensor(self.spatial_scale, dtype=torch.float32)
+        for i, b in enumerate(boxes):
+            v = b.detach().to(torch.float32) * scale.to(b.device)
+            q = torch.where(v.abs() - v.abs().floor() >= 0.5, v.abs().ceil(), v.abs().floor())
+            q = (q * v.sign()).to(torch.int64)
+            rows.append(torch.cat([torch.full_like(q[:, :1], i), q], dim=1))
+        return torch.cat(rows)
+
+    def _forward_distinct(self, feature_map: Tensor, boxes: Sequence[Tensor]) -> HeadOutput:
+        """`forward` in eval mode computed once per distinct quantized RoI: the same numbers
+        (pooling and every later layer see identical inputs), several times faster."""
+        keys = self.quantized_rois(boxes)
+        if keys.numel() and (keys.min() < 0 or keys[:, 1:].max() >= 1 << 12):
+            distinct, inverse = torch.unique(keys, dim=0, return_inverse=True)
+        else:
+            # One int64 per row (12 bits per corner) sorts in the same order as the rows and
+            # makes the unique ~20x faster than torch.unique(dim=0).
+            packed = keys[:, 0]
+            for c in range(1, 5):
+                packed = (packed << 12) | keys[:, c]
+            distinct_packed, inverse = torch.unique(packed, return_inverse=True)
+            distinct = torch.stack([(distinct_packed >> (12 * (4 - c))) & 0xFFF if c else
+                                    distinct_packed >> 48 for c in range(5)], dim=1)
+        # Boxes that round back to exactly those cells (q / scale * scale == q up to rounding).
+        reps = distinct[:, 1:].to(torch.float32) / self.spatial_scale
+        per_image = [reps[distinct[:, 0] == i] for i in range(len(boxes))]
+        # torch.unique sorts rows, so rows of image i are contiguous and in image order.
+        features = self.conv(self.pool(feature_map, per_image))
+        hidden = self.fc(features)
+        return HeadOutput(
+            features=features,
+            class_logits=self.cls_score(hidden)[inverse],
+            box_deltas=self.bbox_pred(hidden)[inverse],
+            feature_rows=inverse,
         )
 
     def set_dropout(self, relu_p: float | None = None, fc_p: float | None = None) -> None:
