@@ -1,0 +1,77 @@
+"""``adafuse benchmark``: every expert and fusion of the paper's Table III, trained (or
+reused), evaluated and reported."""
+
+from __future__ import annotations
+
+import argparse
+
+from .common import HelpFormatter, non_negative_int, positive_float, positive_int
+
+
+def comma_list(text: str) -> tuple[str, ...]:
+    items = tuple(t.strip() for t in text.split(",") if t.strip())
+    if not items:
+        raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {text!r}")
+    return items
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "benchmark",
+        help="train (or reuse) every expert and fusion, evaluate all on the test split, "
+        "write the paper's tables and figures",
+        description="For each seed and architecture: one expert per modality; for RGB-D and "
+        "RGB-D-OF (the prefixes of --modalities) channel fusion, MoDE, late fusion and "
+        "average, and switching (the MoDE gate used hard). Runs train in parallel processes "
+        "(--jobs); a run folder holding a finished run with the same settings is reused, one "
+        "with a checkpoint is resumed. Then one evaluation pass per seed and architecture on "
+        "the test split, and OUT/results.md (Table III: AP/recall and EER at IoU 0.6 and 0.4; "
+        "AP per condition; MoDE's gate weights), results.json, results.csv, figures/ "
+        "(precision-recall curves, gate timeline, qualitative frames) and index.html.",
+        formatter_class=HelpFormatter,
+    )
+    p.add_argument("--data", required=True, help="dataset folder holding annotations.json")
+    p.add_argument("--out", required=True, metavar="DIR",
+                   help="benchmark folder (runs/, eval/, the report)")
+    p.add_argument("--seeds", type=positive_int, default=1,
+                   help="training seeds per method (the table shows mean ± std)")
+    p.add_argument("--archs", type=comma_list, default=("cifarnet",),
+                   help="expert architectures, comma separated (cifarnet, googlenet-xxs)")
+    p.add_argument("--modalities", type=comma_list, default=("rgb", "depth", "flow"),
+                   help="single modalities, comma separated; fusion sets are the prefixes "
+                   "with two or more members")
+    p.add_argument("--expert-iters", type=positive_int, default=2000,
+                   help="training steps of each expert")
+    p.add_argument("--fusion-iters", type=positive_int, default=400,
+                   help="stage-2 steps of MoDE and late fusion")
+    p.add_argument("--expert-lr", type=positive_float, default=0.001,
+                   help="experts' base learning rate")
+    p.add_argument("--fusion-lr", type=positive_float, default=0.001,
+                   help="stage-2 learning rate")
+    p.add_argument("--scale", type=positive_float, default=1.0,
+                   help="resize factor of all images (e.g. 0.5 for faster CPU training)")
+    p.add_argument("--no-channel-fusion", action="store_true",
+                   help="skip the channel (early) fusion experts")
+    p.add_argument("--jobs", type=positive_int, default=2,
+                   help="runs trained at once (the CPU threads are shared between them)")
+    p.add_argument("--max-test-images", type=non_negative_int, default=0,
+                   help="evaluate on at most this many evenly spaced test frames (0: all)")
+    p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from adafuse.engine.bench_report import report_benchmark
+    from adafuse.engine.benchmark import BenchmarkConfig, run_benchmark
+
+    cfg = BenchmarkConfig(
+        data=args.data, out=args.out, seeds=args.seeds, archs=args.archs,
+        modalities=args.modalities, expert_iters=args.expert_iters,
+        fusion_iters=args.fusion_iters, expert_lr=args.expert_lr, fusion_lr=args.fusion_lr,
+        scale=args.scale, jobs=args.jobs, channel_fusion=not args.no_channel_fusion,
+        max_test_images=args.max_test_images or None, device=args.device,
+        progress=not args.quiet)
+    result = run_benchmark(cfg)
+    report_benchmark(result, command=args.command_line)
+    return 0

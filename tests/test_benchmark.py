@@ -1,0 +1,128 @@
+"""`adafuse benchmark`: the plan, run reuse, the tables (mean ± std by hand) and one tiny run
+end to end."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from adafuse.core.errors import AdafuseError
+from adafuse.engine.bench_report import condition_table, format_table, main_table, table_rows
+from adafuse.engine.benchmark import (
+    BenchmarkConfig,
+    _planned_config,
+    _run_state,
+    fusion_sets,
+    plan_jobs,
+    run_benchmark,
+    set_name,
+)
+
+
+def test_fusion_sets_are_the_prefixes_and_names_follow_the_paper():
+    assert fusion_sets(("rgb", "depth", "flow")) == [("rgb", "depth"), ("rgb", "depth", "flow")]
+    assert fusion_sets(("depth", "flow")) == [("depth", "flow")]
+    assert fusion_sets(("rgb",)) == []
+    assert set_name(("rgb", "depth", "flow")) == "RGB-D-OF"
+    assert set_name(("depth", "flow")) == "D-OF"
+
+
+def test_plan_of_one_seed_and_arch(tmp_path):
+    cfg = BenchmarkConfig(data=str(tmp_path), out=str(tmp_path / "b"), expert_iters=7,
+                          fusion_iters=3)
+    jobs, groups = plan_jobs(cfg)
+    names = [j.name.split("/")[-1] for j in jobs]
+    assert names == ["rgb", "depth", "flow", "channel-rgbd", "mode-rgbd", "late-rgbd",
+                     "average-rgbd", "channel-rgbdof", "mode-rgbdof", "late-rgbdof",
+                     "average-rgbdof"]
+    by_name = {j.name.split("/")[-1]: j for j in jobs}
+    assert by_name["channel-rgbdof"].settings["modality"] == "rgb+depth+flow"
+    assert by_name["mode-rgbdof"].needs == ("seed0/cifarnet/rgb", "seed0/cifarnet/depth",
+                                            "seed0/cifarnet/flow")
+    assert by_name["average-rgbd"].iters == 0 and by_name["late-rgbd"].iters == 3
+    assert by_name["rgb"].iters == 7
+    assert len(groups) == 1 and len(groups[0]["runs"]) == 11
+    two = plan_jobs(BenchmarkConfig(data=str(tmp_path), out=str(tmp_path / "b"), seeds=2,
+                                    modalities=("rgb", "depth"), channel_fusion=False))[0]
+    assert len(two) == 2 * 5
+    assert {j.settings["seed"] for j in two} == {0, 1}
+
+
+def test_plan_rejects_a_stacked_or_unknown_modality(tmp_path):
+    for bad in (("rgb+depth", "flow"), ("rgb", "sonar"), ("rgb", "rgb")):
+        with pytest.raises(AdafuseError, match="modalities"):
+            plan_jobs(BenchmarkConfig(data=str(tmp_path), out=str(tmp_path), modalities=bad))
+
+
+def test_run_state_reuses_same_settings_and_refuses_others(tiny_data, tmp_path):
+    cfg = BenchmarkConfig(data=str(tiny_data), out=str(tmp_path / "b"), expert_iters=5)
+    job = plan_jobs(cfg)[0][0]
+    planned = _planned_config(job)
+    assert _run_state(job, planned) == "new"
+    job.run_dir.mkdir(parents=True)
+    (job.run_dir / "config.json").write_text(json.dumps({**planned, "progress": True,
+                                                         "device_resolved": "cpu"}))
+    assert _run_state(job, planned) == "new"  # no weights, no checkpoint yet
+    (job.run_dir / "checkpoint.safetensors").write_bytes(b"x")
+    assert _run_state(job, planned) == "resume"
+    (job.run_dir / "model.safetensors").write_bytes(b"x")
+    (job.run_dir / "summary.json").write_text(json.dumps({"step": 5}))
+    assert _run_state(job, planned) == "done"
+    (job.run_dir / "config.json").write_text(json.dumps({**planned, "lr": 0.5}))
+    with pytest.raises(AdafuseError, match="other settings.*lr"):
+        _run_state(job, planned)
+
+
+def _report(ap: float, recall: float, dark: float) -> dict:
+    def res(a, r):
+        return {"ap": a, "recall": r, "eer": None}
+    return {"frames": 10, "methods": {
+        "expert:rgb": {"iou_0.6": {"all": res(ap, recall), "dark_indoor": res(dark, 0.5)},
+                       "iou_0.4": {"all": res(ap + 0.1, recall), "dark_indoor": res(dark, 0.5)}},
+        "mode-rgbd": {"iou_0.6": {"all": res(0.5, 0.6), "dark_indoor": res(0.4, 0.5)},
+                      "iou_0.4": {"all": res(0.6, 0.7), "dark_indoor": res(0.4, 0.5)},
+                      "mean_frame_weights_by_condition": {"dark_indoor": {"rgb": 0.3,
+                                                                          "depth": 0.7}}}}}
+
+
+def test_tables_give_mean_and_sample_std_over_seeds():
+    reports = {"seed0/cifarnet": _report(0.10, 0.30, 0.0),
+               "seed1/cifarnet": _report(0.20, 0.50, 0.1)}
+    rows = table_rows(reports, ("rgb", "depth"), ("cifarnet",))
+    assert [(r.input, r.method) for r in rows] == [("RGB", "expert"), ("RGB-D", "MoDE")]
+    mean, std = rows[0].stat(0.6, "all", "ap")
+    # (0.10 + 0.20) / 2 = 0.15; sample std = sqrt(2 * 0.05^2 / 1) = 0.0707
+    assert mean == pytest.approx(0.15) and std == pytest.approx(0.070710678)
+    assert math.isnan(rows[0].stat(0.6, "all", "eer")[0])
+    head, body = main_table(rows)
+    assert body[0][3] == "15.0 ± 7.1 / 40.0 ± 14.1" and body[0][4] == "n/a"
+    assert body[0][5].startswith("25.0 ± 7.1")
+    assert body[1][3] == "50.0 ± 0.0 / 60.0 ± 0.0"
+    head, body = condition_table(rows)
+    assert head[3:] == ["all", "dark_indoor"] and body[0][4] == "5.0 ± 7.1"
+    assert "MoDE" in format_table(head, body)
+
+
+def test_tiny_benchmark_end_to_end_and_reuse(tiny_data, tmp_path):
+    cfg = BenchmarkConfig(data=str(tiny_data), out=str(tmp_path / "bench"),
+                          modalities=("rgb", "depth"), channel_fusion=False, expert_iters=2,
+                          fusion_iters=2, jobs=2, val_images=2, max_test_images=2,
+                          progress=False)
+    logs: list[str] = []
+    first = run_benchmark(cfg, log=logs.append)
+    assert len(first.trained) == 5 and not first.reused
+    report = first.reports["seed0/cifarnet"]
+    assert {"expert:rgb", "expert:depth", "mode-rgbd", "mode-rgbd/switching", "late-rgbd",
+            "average-rgbd"} <= set(report["methods"])
+    bench = json.loads((tmp_path / "bench" / "benchmark.json").read_text())
+    assert bench["groups"][0]["runs"][0] == "runs/seed0/cifarnet/rgb"
+    assert (tmp_path / "bench" / "runs/seed0/cifarnet/rgb/train.log").is_file()
+    logs.clear()
+    again = run_benchmark(cfg, log=logs.append)
+    assert again.trained == [] and len(again.reused) == 5
+    assert any("reusing the evaluation" in line for line in logs)
+    # The same numbers, read back from the saved evaluation (NaN != NaN, so compare text).
+    assert json.dumps(again.reports["seed0/cifarnet"]["methods"], sort_keys=True) == \
+        json.dumps(report["methods"], sort_keys=True)
