@@ -1,10 +1,10 @@
-# Two entry points for a new user; each creates the environment if it is missing.
+# Entry points for a new user; each creates the environment if it is missing.
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test lint clean-demo
+.PHONY: venv demo demo-quick test lint clean-demo
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -12,9 +12,16 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
-## demo: build the default InOutDoor-Sim dataset into demo/ and write its contact sheet
+## venv: create .venv with adafuse and its dependencies (nothing else)
+venv: $(STAMP)
+
+## demo: dataset, every expert and fusion, evaluation and report into demo/ (~15 min, 2 cores)
 demo: $(STAMP)
-	$(BIN)/adafuse synth --out demo/inoutdoor-sim --preset default --overwrite
+	$(BIN)/adafuse demo --out demo
+
+## demo-quick: the same at a smaller size into demo-quick/ (~3 min)
+demo-quick: $(STAMP)
+	$(BIN)/adafuse demo --quick --out demo-quick
 
 ## test: run the test suite (and ruff)
 test: $(STAMP)
@@ -22,4 +29,4 @@ test: $(STAMP)
 	$(BIN)/pytest
 
 clean-demo:
-	rm -rf demo
+	rm -rf demo demo-quick

@@ -126,3 +126,19 @@ def test_tiny_benchmark_end_to_end_and_reuse(tiny_data, tmp_path):
     # The same numbers, read back from the saved evaluation (NaN != NaN, so compare text).
     assert json.dumps(again.reports["seed0/cifarnet"]["methods"], sort_keys=True) == \
         json.dumps(report["methods"], sort_keys=True)
+
+
+def test_demo_dataset_is_reused_and_never_replaced(tmp_path):
+    from adafuse.engine.demo import DemoSize, _dataset
+
+    size = DemoSize(frames=8, width=160, height=120, expert_iters=1, fusion_iters=1,
+                    fusion_lr=0.001)
+    logs: list[str] = []
+    data = _dataset(tmp_path, size, 0, False, logs.append)
+    assert (data / "annotations.json").is_file() and logs[-1].startswith("generating")
+    stamp = (data / "annotations.json").stat().st_mtime_ns
+    assert _dataset(tmp_path, size, 0, False, logs.append) == data
+    assert logs[-1].startswith("reusing") and (data / "annotations.json").stat().st_mtime_ns \
+        == stamp
+    with pytest.raises(AdafuseError, match="other settings.*seed"):
+        _dataset(tmp_path, size, 1, False, logs.append)
