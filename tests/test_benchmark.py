@@ -142,3 +142,18 @@ def test_demo_dataset_is_reused_and_never_replaced(tmp_path):
         == stamp
     with pytest.raises(AdafuseError, match="other settings.*seed"):
         _dataset(tmp_path, size, 1, False, logs.append)
+
+
+def test_qualitative_frames_pick_the_most_people_per_condition():
+    from adafuse.engine.plots import pick_frames_per_condition
+
+    frames = [{"image_id": 1, "condition": "outdoor"}, {"image_id": 2, "condition": "outdoor"},
+              {"image_id": 3, "condition": "dark_indoor"}, {"image_id": 4,
+                                                            "condition": "dark_indoor"}]
+    ann = [{"image_id": 2}, {"image_id": 2}, {"image_id": 1}, {"image_id": 1, "ignore": 1},
+           {"image_id": 1, "ignore": 1}, {"image_id": 4}]
+    # Ignored people do not count (1 has one, 2 has two); dark: 4 has one, 3 none.
+    assert pick_frames_per_condition(frames, ann) == {"dark_indoor": 4, "outdoor": 2}
+    ties = [{"image_id": 7, "condition": "motion_blur"}, {"image_id": 8,
+                                                          "condition": "motion_blur"}]
+    assert pick_frames_per_condition(ties, []) == {"motion_blur": 7}

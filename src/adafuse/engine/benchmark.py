@@ -370,7 +370,7 @@ def run_benchmark(cfg: BenchmarkConfig, *, log: Callable[[str], None] = print
                                        split="test", device=cfg.device,
                                        max_images=cfg.max_test_images,
                                        progress=cfg.progress)
-        report.update(fingerprint=fingerprint, max_images=cfg.max_test_images)
+        report.update(fingerprint=fingerprint, max_images=cfg.max_test_images, scale=cfg.scale)
         path.parent.mkdir(parents=True, exist_ok=True)
         write_json(path.with_suffix(".frames.json"), frames)
         write_json(path, report)
