@@ -138,3 +138,28 @@ def test_bad_configurations_are_refused():
     with pytest.raises(AdafuseError, match="feature shapes"):
         FusedDetector(experts=[_experts(1)[0], googlenet], modalities=["rgb", "depth"],
                       method="average", fusion_head=None)
+
+
+@pytest.mark.parametrize("method", ["mode", "late"])
+@pytest.mark.parametrize("present", [None, [True, False]])
+def test_head_on_distinct_rois_matches_the_head_on_every_region(method, present):
+    if method == "late" and present is not None:
+        pytest.skip("late fusion refuses a missing sensor")
+    det = _detector(method).eval()
+    g = torch.Generator().manual_seed(3)
+    images = [torch.randn(1, 3, 96, 128, generator=g) * 50 for _ in range(2)]
+    xy = torch.rand(3000, 2, generator=g) * torch.tensor([100.0, 70.0])
+    boxes = [torch.cat((xy, xy + torch.rand(3000, 2, generator=g) * 30 + 4), 1)]
+    mask = None if present is None else torch.tensor(present)
+    with torch.no_grad():
+        outs = det.expert_outputs(images, boxes)
+        assert all(o.feature_rows is not None for o in outs)
+        fast = det.fuse(outs, boxes, mask)
+        # The same outputs with one map per region: the head runs on every region.
+        dense = [ExpertOutput(distinct_features=o.features, class_logits=o.class_logits,
+                              class_probs=o.class_probs, box_deltas=o.box_deltas,
+                              regions_per_image=o.regions_per_image) for o in outs]
+        slow = det.fuse(dense, boxes, mask)
+    torch.testing.assert_close(fast.fused_probs, slow.fused_probs, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(fast.weights, slow.weights, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(fast.boxes, slow.boxes, rtol=1e-5, atol=1e-4)

@@ -172,6 +172,32 @@ class FusedDetector(nn.Module):
                              f"{', '.join(self.modalities)}), got {len(images)}")
         return [e(x, proposals) for e, x in zip(self.experts, images, strict=True)]
 
+    @staticmethod
+    def _head_inputs(outputs: Sequence[ExpertOutput], mask: Tensor, present: Tensor | None
+                     ) -> tuple[list[Tensor], Tensor | None]:
+        """The fusion head's input maps, one (N, C, P, P) tensor per expert, and the row of
+        each region in them (None: row r is region r).
+
+        When every expert keeps its maps per distinct RoI (eval mode on many windows) the
+        experts pooled the same windows, so their ``feature_rows`` agree and the head needs
+        one row per distinct RoI: a dense frame's gate then reads a fraction of the maps.
+        A missing sensor's maps are zeros, as in stage-2 sensor dropout.
+        """
+        rows = outputs[0].feature_rows
+        shared = (rows is not None and (present is None or present.dim() == 1)
+                  and all(o.feature_rows is not None and torch.equal(o.feature_rows, rows)
+                          for o in outputs[1:]))
+        if shared:
+            distinct, rows = torch.unique(rows, return_inverse=True)
+            features = [o.distinct_features[distinct] for o in outputs]
+            if not bool(mask.all()):
+                # present is per frame here, so the mask is the same on every row.
+                features = [f * mask[0, k].to(f.dtype) for k, f in enumerate(features)]
+            return features, rows
+        features = [o.features * mask[:, k].to(o.features.dtype).view(-1, 1, 1, 1)
+                    for k, o in enumerate(outputs)]
+        return features, None
+
     def fuse(self, outputs: Sequence[ExpertOutput], proposals: Sequence[Tensor],
              present: Tensor | None = None) -> FusedOutput:
         """Combine M experts' outputs for the regions ``proposals``.
@@ -185,12 +211,11 @@ class FusedDetector(nn.Module):
                 else present.to(device=probs.device, dtype=torch.bool).expand(r, m))
         if not bool(mask.any(dim=1).all()):
             raise MissingSensorError("every sensor is missing for some frame: nothing to fuse")
-        # A missing sensor's region features are zeros, as in stage-2 sensor dropout.
-        features = [o.features * mask[:, k].to(o.features.dtype).view(-1, 1, 1, 1)
-                    for k, o in enumerate(outputs)]
+        features, rows = self._head_inputs(outputs, mask, present)
         gate_logits = late_logits = None
         if self.method in ("mode", "switching"):
             gate_logits = self.fusion_head(features)
+            gate_logits = gate_logits if rows is None else gate_logits[rows]
             weights = gate_weights(gate_logits, mask)
             if self.method == "switching":
                 weights = nn.functional.one_hot(weights.argmax(dim=1), m).to(probs.dtype)
@@ -207,6 +232,7 @@ class FusedDetector(nn.Module):
                     "its classifier was fitted to all experts' features (use mode or average, "
                     "which renormalise over the sensors present)")
             late_logits = self.fusion_head(features)
+            late_logits = late_logits if rows is None else late_logits[rows]
             fused = torch.softmax(late_logits, dim=1)
             weights = torch.full((r, m), 1.0 / m, dtype=probs.dtype, device=probs.device)
         expert_boxes = torch.stack(
