@@ -4,7 +4,7 @@ import pytest
 import torch
 from torchvision.ops import box_iou
 
-from adafuse.ops.boxes import BoxCoder, clip_boxes, postprocess_detections
+from adafuse.ops.boxes import BoxCoder, clip_boxes, greedy_nms, postprocess_detections
 
 
 def test_encode_hand_computed():
@@ -107,3 +107,25 @@ def test_postprocess_many_boxes_respects_limits():
     assert (det.boxes[:, 2] <= 640).all() and (det.boxes[:, 3] <= 480).all()
     iou = box_iou(det.boxes, det.boxes) - torch.eye(len(det))
     assert iou.max() <= 0.3 + 1e-6
+
+
+def _reference_greedy_nms(boxes, scores, threshold):
+    """Textbook greedy NMS over every box, ties by input order."""
+    order = sorted(range(len(scores)), key=lambda i: (-float(scores[i]), i))
+    iou = box_iou(boxes, boxes)
+    kept = []
+    for i in order:
+        if all(iou[i, j] <= threshold for j in kept):
+            kept.append(i)
+    return kept
+
+
+@pytest.mark.parametrize("max_kept,first_chunk", [(5, 8), (40, 16), (100, 1024), (500, 8)])
+def test_chunked_greedy_nms_equals_nms_over_all_boxes(max_kept, first_chunk):
+    g = torch.Generator().manual_seed(0)
+    xy = torch.rand(600, 2, generator=g) * 200
+    boxes = torch.cat((xy, xy + torch.rand(600, 2, generator=g) * 60 + 5), 1)
+    # Quantized scores: many ties, as deduplicated RoIs give.
+    scores = (torch.rand(600, generator=g) * 20).floor() / 20
+    got = greedy_nms(boxes, scores, 0.3, max_kept, first_chunk=first_chunk).tolist()
+    assert got == _reference_greedy_nms(boxes, scores, 0.3)[:max_kept]

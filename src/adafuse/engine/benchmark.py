@@ -265,6 +265,13 @@ def _train_all(jobs: list[Job], states: dict[str, str], workers: int, threads: i
     bar = tqdm(total=sum(max(j.iters, 1) for j in todo.values()), desc="training",
                unit="step", disable=not progress, dynamic_ncols=True)
     finished_steps = 0
+
+    def say(message: str) -> None:
+        if progress and log is print:
+            bar.write(message)  # above the bar, not glued to its line
+        else:
+            log(message)
+
     ctx = multiprocessing.get_context("spawn")  # no forked torch/OpenMP state in children
     running: dict[Any, tuple[Job, Any]] = {}  # connection -> (job, process)
     in_main_thread = threading.current_thread() is threading.main_thread()
@@ -282,7 +289,7 @@ def _train_all(jobs: list[Job], states: dict[str, str], workers: int, threads: i
                 proc.start()
                 send.close()
                 running[receive] = (job, proc)
-                log(f"started {name} ({job.iters} steps)")
+                say(f"started {name} ({job.iters} steps)")
             if not running:
                 raise AdafuseError(f"cannot schedule {', '.join(todo)}: a needed run is "
                                    "missing")
@@ -299,7 +306,7 @@ def _train_all(jobs: list[Job], states: dict[str, str], workers: int, threads: i
                 seconds[job.name] = float(value)
                 done.add(job.name)
                 finished_steps += max(job.iters, 1)
-                log(f"finished {job.name} in {seconds[job.name]:.0f} s")
+                say(f"finished {job.name} in {seconds[job.name]:.0f} s")
             live = sum(min(_logged_step(j.run_dir), j.iters) for j, _ in running.values())
             bar.n = finished_steps + live
             bar.set_postfix_str(", ".join(j.name.rsplit("/", 1)[-1]

@@ -20,6 +20,7 @@ __all__ = [
     "Detections",
     "box_iou",
     "clip_boxes",
+    "greedy_nms",
     "postprocess_detections",
 ]
 
@@ -175,8 +176,31 @@ def postprocess_detections(
     boxes, scores, idx = boxes[keep], scores[keep], idx[keep]
     keep = remove_small_boxes(boxes, min_size)
     boxes, scores, idx = boxes[keep], scores[keep], idx[keep]
-    keep = nms(boxes, scores, nms_threshold)[:max_detections]
+    keep = greedy_nms(boxes, scores, nms_threshold, max_detections)
     return Detections(boxes=boxes[keep], scores=scores[keep], region_indices=idx[keep])
+
+
+def greedy_nms(boxes: Tensor, scores: Tensor, iou_threshold: float, max_kept: int,
+               first_chunk: int = 1024) -> Tensor:
+    """Indices of the first ``max_kept`` boxes greedy NMS keeps, in decreasing score order;
+    ties broken by input order (a stable sort), so the result never depends on the sorting
+    implementation (deduplicated RoIs give many equal scores).
+
+    Greedy NMS decides a box from the higher-scoring boxes alone, so NMS over the best k boxes
+    yields the first detections of NMS over all of them: once a chunk keeps ``max_kept``, the
+    rest is never compared (weak detectors leave tens of thousands of candidates per frame).
+    """
+    order = torch.argsort(scores, descending=True, stable=True)
+    ranked = boxes[order]
+    # torchvision's nms orders by its scores argument; strictly decreasing ranks make that
+    # order exactly ours.
+    rank = -torch.arange(len(order), dtype=torch.float32, device=boxes.device)
+    k = max(first_chunk, max_kept)
+    while True:
+        keep = nms(ranked[:k].float(), rank[:k], iou_threshold)
+        if len(keep) >= max_kept or k >= len(order):
+            return order[keep[:max_kept]]
+        k *= 4
 
 
 def _as_float(t: Tensor) -> Tensor:
