@@ -132,7 +132,7 @@ def test_demo_dataset_is_reused_and_never_replaced(tmp_path):
     from adafuse.engine.demo import DemoSize, _dataset
 
     size = DemoSize(frames=8, width=160, height=120, expert_iters=1, fusion_iters=1,
-                    fusion_lr=0.001)
+                    fusion_lr=0.001, val_images=1, test_images=1)
     logs: list[str] = []
     data = _dataset(tmp_path, size, 0, False, logs.append)
     assert (data / "annotations.json").is_file() and logs[-1].startswith("generating")

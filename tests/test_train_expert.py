@@ -11,7 +11,7 @@ from adafuse.cli import main as cli_main
 from adafuse.core.errors import AdafuseError
 from adafuse.data.loader import DetectionDataset, collate_samples
 from adafuse.engine.checkpoint import load_checkpoint, load_weights, save_checkpoint
-from adafuse.engine.simple_eval import (
+from adafuse.engine.metrics import (
     ImageResult,
     average_precision,
     equal_error_rate,

@@ -163,6 +163,13 @@ def test_plot_gate_timeline(experts, tmp_path, capsys):
     no_weights.write_text(json.dumps([{"sequence": "s", "frame_index": 0, "frame_weights": {}}]))
     assert cli_main(["plot", str(no_weights), "--out", str(tmp_path / "x.png")]) == 2
     assert "no gate weights" in capsys.readouterr().err
+    for kind in ("pr", "frames"):
+        png = tmp_path / f"{kind}.png"
+        assert cli_main(["plot", str(frames), "--kind", kind, "--out", str(png)]) == 2
+        assert "needs --data" in capsys.readouterr().err
+        assert cli_main(["plot", str(frames), "--kind", kind, "--data", str(data),
+                         "--out", str(png)]) == 0
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_pruned_one_pass_detections_equal_the_detectors_own(experts, tmp_path):

@@ -7,14 +7,29 @@ Each subcommand is one module of this package with ``add_parser(sub)`` (its argu
 from __future__ import annotations
 
 import argparse
+import shlex
 import sys
 
 from adafuse import __version__
 from adafuse.core.errors import AdafuseError
 
-from . import check_data, convert, evaluate, plot, synth, train_expert, train_fusion
+from . import (
+    benchmark,
+    check_data,
+    convert,
+    demo,
+    detect,
+    evaluate,
+    export,
+    plot,
+    robustness,
+    synth,
+    train_expert,
+    train_fusion,
+)
 
-COMMANDS = (synth, train_expert, train_fusion, evaluate, plot, convert, check_data)
+COMMANDS = (demo, synth, train_expert, train_fusion, evaluate, benchmark, robustness, plot,
+            convert, check_data, detect, export)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -33,6 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    # Reports record the command that made them.
+    args.command_line = "adafuse " + shlex.join(sys.argv[1:] if argv is None else argv)
     try:
         return args.func(args)
     except AdafuseError as exc:

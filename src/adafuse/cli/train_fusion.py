@@ -57,7 +57,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from adafuse.engine.simple_eval import APResult
+    from adafuse.engine.metrics import APResult
     from adafuse.engine.train_expert import format_ap_table
     from adafuse.engine.train_fusion import build_fusion_config, train_fusion
 

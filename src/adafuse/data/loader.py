@@ -10,7 +10,9 @@ becomes ``(x, y, x + w, y + h)``, times the resize factors.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import shutil
+import tempfile
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,7 +27,15 @@ from adafuse.core.errors import AdafuseError
 from adafuse.data.flow import FlowCache, FlowSettings
 from adafuse.data.modalities import FrameContext, get_modality, pixel_means
 
-__all__ = ["Batch", "DetectionDataset", "Sample", "collate_samples", "load_dataset_index"]
+__all__ = ["Batch", "DetectionDataset", "RawCorruption", "Sample", "collate_samples",
+           "load_dataset_index"]
+
+# A corruption of raw sensor data (`adafuse.data.corruptions.FrameCorruption`):
+# ``(source, raw, image_id) -> raw`` with ``source`` a dataset modality (``rgb``: (H, W, 3)
+# uint8 BGR as OpenCV reads it, ``depth``: (H, W) uint16 mm), returning an array of the same
+# shape and dtype, or ``raw`` itself where it changes nothing. It may have an
+# ``applies_to(source) -> bool`` method: sources it declines are not read for it.
+RawCorruption = Callable[[str, np.ndarray, int], np.ndarray]
 
 
 @dataclass
@@ -123,6 +133,12 @@ class DetectionDataset(Dataset):
         flow: flow settings (used by modalities that need flow).
         cache_root: folder for derived inputs (default ``root/cache``).
         annotations: an already loaded annotations dict (skips reading the file again).
+        corruption: corrupts the raw sensor files a frame's encoding reads (see
+            `RawCorruption`; None = clean). Flow is then computed from the corrupted current
+            and previous RGB frames. The corrupted files are written to a private temporary
+            folder that the modality's encoder reads instead of the dataset (so every
+            registered modality works unchanged); flow of corrupted frames is cached only
+            there, never in ``cache_root``. The dataset is never written.
 
     Raises AdafuseError for an unknown split or modality, and for a dataset that lacks the
     modality's files (naming the first missing file).
@@ -138,9 +154,11 @@ class DetectionDataset(Dataset):
         flow: FlowSettings | None = None,
         cache_root: str | Path | None = None,
         annotations: dict[str, Any] | None = None,
+        corruption: RawCorruption | None = None,
     ) -> None:
         self.root = Path(root)
         self.split = split
+        self.corruption = corruption
         self.modality_name = modality
         self.modality = get_modality(modality)
         if not 0 < scale <= 4:
@@ -219,7 +237,60 @@ class DetectionDataset(Dataset):
             previous=self.previous[index],
             flow_cache=self.flow_cache,
         )
+        if self.corruption is not None:
+            return self._encoded_corrupted(ctx)
         return self.modality.encode(ctx)
+
+    def _encoded_corrupted(self, ctx: FrameContext) -> np.ndarray:
+        """`encoded` with ``self.corruption`` applied to the raw files it reads (the current
+        frame's sources, and the previous frame's for modalities that need flow)."""
+        corruption = self.corruption
+        assert corruption is not None
+        applies = getattr(corruption, "applies_to", None)
+        sources = [s for s in self.modality.sources if applies is None or applies(s)]
+        # The previous frame is read (and so corrupted) only for flow.
+        records = [ctx.image] if ctx.previous is None else [ctx.image, ctx.previous]
+        changed: dict[tuple[int, str], np.ndarray] = {}
+        for k, rec in enumerate(records[: 2 if self.modality.needs_flow else 1]):
+            for source in sources:
+                path = ctx.path(source, rec)
+                raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+                if raw is None:
+                    raise AdafuseError(f"{path}: missing or unreadable {source!r} image")
+                out = corruption(source, raw, int(rec["id"]))
+                if out is raw:
+                    continue
+                if out.shape != raw.shape or out.dtype != raw.dtype:
+                    raise AdafuseError(f"corruption {corruption} of {path} changed its shape or "
+                                       f"type: {raw.dtype} {raw.shape} -> {out.dtype} {out.shape}")
+                changed[(k, source)] = out
+        if not changed:
+            return self.modality.encode(ctx)
+        # Lossless PNGs of the corrupted inputs in a scratch folder, with records pointing at
+        # them; unchanged sources keep pointing into the dataset.
+        scratch = Path(tempfile.mkdtemp(prefix="adafuse-corrupt-"))
+        try:
+            new_records = []
+            for k, rec in enumerate(records):
+                files = {src: str(self.root / rel) for src, rel in rec["modalities"].items()}
+                for source in sources:
+                    if (k, source) in changed:
+                        target = scratch / source / f"{k}-{rec['id']}.png"
+                        target.parent.mkdir(parents=True, exist_ok=True)
+                        if not cv2.imwrite(str(target), changed[(k, source)],
+                                           [cv2.IMWRITE_PNG_COMPRESSION, 0]):
+                            raise AdafuseError(f"{target}: cannot write a corrupted input")
+                        files[source] = str(target)
+                new_records.append({**rec, "modalities": files})
+            flow_cache = (FlowCache(cache_root=scratch / "cache", settings=self.flow_settings)
+                          if self.modality.needs_flow else None)
+            corrupted = FrameContext(
+                root=scratch, image=new_records[0],
+                previous=new_records[1] if len(new_records) > 1 else None,
+                flow_cache=flow_cache)
+            return self.modality.encode(corrupted)
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
 
     def __getitem__(self, index: int) -> Sample:
         img = self.images[index]

@@ -19,7 +19,7 @@ from torch.utils.data import Dataset
 
 from adafuse.core.errors import AdafuseError
 from adafuse.data.flow import FlowSettings
-from adafuse.data.loader import DetectionDataset, load_dataset_index
+from adafuse.data.loader import DetectionDataset, RawCorruption, load_dataset_index
 
 __all__ = ["MultiModalBatch", "MultiModalDataset", "MultiModalSample", "collate_multimodal"]
 
@@ -74,6 +74,8 @@ class MultiModalDataset(Dataset):
         scale: resize factor (the same for all modalities, so boxes and regions are shared).
         flow: optical-flow settings for modalities that need flow.
         annotations: an already loaded annotations dict.
+        corruption: raw-sensor corruption applied by every modality's dataset (see
+            `adafuse.data.loader.DetectionDataset`; None = clean).
     """
 
     def __init__(
@@ -85,6 +87,7 @@ class MultiModalDataset(Dataset):
         scale: float = 1.0,
         flow: FlowSettings | None = None,
         annotations: dict[str, Any] | None = None,
+        corruption: RawCorruption | None = None,
     ) -> None:
         if not modalities:
             raise AdafuseError("a multimodal dataset needs at least one modality")
@@ -94,7 +97,7 @@ class MultiModalDataset(Dataset):
         self.modalities = tuple(modalities)
         self.parts = tuple(
             DetectionDataset(root=root, split=split, modality=m, scale=scale, flow=flow,
-                             annotations=data)
+                             annotations=data, corruption=corruption)
             for m in self.modalities
         )
         self.images = self.parts[0].images

@@ -127,7 +127,9 @@ def plan_jobs(cfg: BenchmarkConfig) -> tuple[list[Job], list[dict[str, Any]]]:
         if m not in MODALITIES or "+" in m:
             raise AdafuseError(f"--modalities: {m!r} is not a single modality; choose from "
                                f"{', '.join(k for k in MODALITIES if '+' not in k)}")
-    root = Path(cfg.out)
+    # Absolute: fusion runs record their experts' folders, and a relative --out would tie
+    # them to the directory the benchmark was started from.
+    root = Path(cfg.out).resolve()
     data = str(Path(cfg.data).resolve())
     common = {"data": data, "device": cfg.device, "progress": False, "test_eval": False,
               "val_every": 0, "max_eval_images": cfg.val_images}
@@ -376,7 +378,7 @@ def run_benchmark(cfg: BenchmarkConfig, *, log: Callable[[str], None] = print
         report, frames = evaluate_runs([root / r for r in g["runs"]], data=cfg.data,
                                        split="test", device=cfg.device,
                                        max_images=cfg.max_test_images,
-                                       progress=cfg.progress)
+                                       progress=cfg.progress, box_variant=False)
         report.update(fingerprint=fingerprint, max_images=cfg.max_test_images, scale=cfg.scale)
         path.parent.mkdir(parents=True, exist_ok=True)
         write_json(path.with_suffix(".frames.json"), frames)

@@ -32,13 +32,18 @@ class DemoSize:
     expert_iters: int
     fusion_iters: int
     fusion_lr: float
+    val_images: int  # frames of each run's final validation
+    test_images: int  # evenly spaced test frames evaluated
 
 
+# Sized for 2 CPU cores: two experts train at about 4.5 steps/s each side by side, and the
+# evaluation of all 13 methods costs about 4.5 s per 320x240 frame (weak experts score a large
+# share of the 24k windows above 0.05, and all of those reach every fusion).
 DEMO_SIZES = {
-    "standard": DemoSize(frames=400, width=320, height=240, expert_iters=1000,
-                         fusion_iters=300, fusion_lr=0.005),
-    "quick": DemoSize(frames=200, width=320, height=240, expert_iters=250, fusion_iters=100,
-                      fusion_lr=0.005),
+    "standard": DemoSize(frames=400, width=320, height=240, expert_iters=600,
+                         fusion_iters=300, fusion_lr=0.005, val_images=10, test_images=40),
+    "quick": DemoSize(frames=200, width=320, height=240, expert_iters=150, fusion_iters=60,
+                      fusion_lr=0.005, val_images=5, test_images=16),
 }
 
 
@@ -82,7 +87,8 @@ def run_demo(out: str | Path, *, quick: bool = False, jobs: int = 2, seed: int =
     cfg = BenchmarkConfig(data=str(data), out=str(out / "benchmark"), seeds=1,
                           archs=("cifarnet",), modalities=("rgb", "depth", "flow"),
                           expert_iters=size.expert_iters, fusion_iters=size.fusion_iters,
-                          fusion_lr=size.fusion_lr, jobs=jobs, device=device,
+                          fusion_lr=size.fusion_lr, val_images=size.val_images,
+                          max_test_images=size.test_images, jobs=jobs, device=device,
                           progress=progress)
     result = run_benchmark(cfg, log=log)
     result.seconds["dataset"] = synth_s

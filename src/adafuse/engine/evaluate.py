@@ -19,14 +19,14 @@ from pathlib import Path
 from typing import Any
 
 from adafuse.core.errors import AdafuseError
-from adafuse.data.loader import load_dataset_index
+from adafuse.data.loader import RawCorruption, load_dataset_index
 from adafuse.data.multimodal import MultiModalDataset, MultiModalSample
 from adafuse.detector import FusedDetector
 from adafuse.engine.checkpoint import load_weights
 from adafuse.engine.common import resolve_device
 from adafuse.engine.experts_io import ExpertRun, load_expert_run, shared_proposals
 from adafuse.engine.fused_eval import detect_all
-from adafuse.engine.simple_eval import evaluate_by_condition
+from adafuse.engine.metrics import evaluate_by_condition
 from adafuse.engine.train_expert import dataset_conditions
 from adafuse.engine.train_fusion import (
     build_fused_detector,
@@ -102,13 +102,18 @@ def evaluate_runs(
     max_images: int | None = None,
     progress: bool = True,
     variants: bool = True,
+    box_variant: bool = True,
+    corruption: RawCorruption | None = None,
 ) -> tuple[dict[str, Any], dict[str, list[dict[str, Any]]]]:
     """AP at IoU 0.6 and 0.4 (overall, per condition, far outdoor people) of every run, and the
     per-frame records (detections, gate weights) of every run.
 
     With ``variants`` every MoDE run is also reported as ``<run>/switching`` (its gate used
-    hard) and ``<run>/boxes=<other>`` (the other box source: the first modality's expert's
-    boxes, or gated), at no extra expert cost.
+    hard) and, with ``box_variant``, ``<run>/boxes=<other>`` (the other box source: the first
+    modality's expert's boxes, or gated), at no extra expert cost.
+
+    ``corruption`` corrupts the raw sensor data of every frame before encoding (flow is
+    computed from the corrupted RGB); see `adafuse.data.loader.DetectionDataset`.
 
     Returns (report, frames): report["methods"][name] holds ``iou_0.6``/``iou_0.4`` tables,
     ``mean_frame_weights_by_condition`` for fused methods and ``frames_without_input``.
@@ -155,6 +160,8 @@ def evaluate_runs(
             fused[f"{name}/switching"] = FusedDetector(
                 experts=list(det.experts), modalities=det.modalities, method="switching",
                 fusion_head=det.fusion_head, box_source=det.box_source)
+            if not box_variant:
+                continue
             other = det.modalities[0] if det.box_source == "gated" else "gated"
             fused[f"{name}/boxes={other}"] = FusedDetector(
                 experts=list(det.experts), modalities=det.modalities, method="mode",
@@ -176,7 +183,8 @@ def evaluate_runs(
     if any(r.config.scale != scale for r in all_runs):
         raise AdafuseError("the runs were trained at different --scale; evaluate them apart")
     dataset = MultiModalDataset(root=data, split=split, modalities=mods, scale=scale,
-                                flow=flow_settings_for(all_runs), annotations=ann)
+                                flow=flow_settings_for(all_runs), annotations=ann,
+                                corruption=corruption)
     proposals = shared_proposals(all_runs, dataset[0].size[0])
     positions = _sequence_positions(dataset)
 

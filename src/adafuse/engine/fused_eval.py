@@ -21,11 +21,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from torch import Tensor
 from tqdm.auto import tqdm
 
 from adafuse.data.multimodal import MultiModalDataset, MultiModalSample
 from adafuse.detector import FusedDetector, MissingSensorError, detections_from_output
-from adafuse.engine.simple_eval import ImageResult
+from adafuse.engine.metrics import ImageResult
 from adafuse.models import FastRCNNExpert
 from adafuse.ops import SlidingWindowProposals
 from adafuse.ops.boxes import postprocess_detections
@@ -115,12 +116,17 @@ def detect_all(
         results[f"expert:{mod}"] = MethodResults(modalities=(mod,))
     n = len(dataset) if max_images is None else min(len(dataset), max_images)
     positions = np.linspace(0, len(dataset) - 1, n).round().astype(int) if n else []
+    windows: dict[tuple[int, int], Tensor] = {}
     for pos in tqdm(positions, desc="detect", disable=not progress, leave=False):
         sample = dataset[int(pos)]
         present_all = (tuple(bool(p) for p in present_fn(int(pos), sample))
                        if present_fn is not None else (True,) * len(dataset.modalities))
         available = dict(zip(dataset.modalities, present_all, strict=True))
-        regions = [proposals(sample.size).to(device)]
+        if sample.size not in windows:
+            # One tensor per image size: the experts' heads then reuse their distinct-RoI
+            # bookkeeping for it (`FastRCNNHead` memoises on the tensor) across frames.
+            windows[sample.size] = proposals(sample.size).to(device)
+        regions = [windows[sample.size]]
         outputs = {
             mod: e(sample.images[dataset.modalities.index(mod)][None].to(device), regions)
             for mod, e in pool.items()
@@ -150,6 +156,7 @@ def detect_all(
                                          score_threshold)
             record(name, (mod,), det.boxes, det.scores, torch.zeros((len(det), 0)),
                    torch.zeros(0))
+        pruned: dict[tuple, tuple[list, list]] = {}
         for name, fd in fused.items():
             m = fd.num_experts
             present = torch.tensor([available[k] for k in fd.modalities], device=device)
@@ -166,7 +173,11 @@ def detect_all(
                     record(name, fd.modalities, *empty, torch.zeros((0, m)),
                            torch.full((m,), float("nan")))
                     continue
-                outs, regs = [o.select(keep) for o in outs], [regions[0][keep]]
+                # Methods over the same experts and sensors prune the same regions.
+                key = (fd.modalities, tuple(bool(p) for p in present))
+                if key not in pruned:
+                    pruned[key] = ([o.select(keep) for o in outs], [regions[0][keep]])
+                outs, regs = pruned[key]
             try:
                 out = fd.fuse(outs, regs, present)
             except MissingSensorError as exc:

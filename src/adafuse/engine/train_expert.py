@@ -60,7 +60,7 @@ from adafuse.engine.common import (
     step_seed,
     write_json,
 )
-from adafuse.engine.simple_eval import APResult, ImageResult, evaluate_by_condition
+from adafuse.engine.metrics import APResult, ImageResult, evaluate_by_condition
 from adafuse.models import ARCHITECTURES, FastRCNNExpert, build_expert, fast_rcnn_loss
 from adafuse.models.losses import FastRCNNLoss
 from adafuse.ops import RegionSampler, SlidingWindowProposals, geometric_heights
@@ -274,7 +274,7 @@ def evaluate_expert(
     progress: bool = False,
 ) -> dict[str, APResult]:
     """Simple AP at ``iou_threshold`` on ``dataset`` overall, per condition and for far people
-    outdoors (`adafuse.engine.simple_eval.evaluate_by_condition`)."""
+    outdoors (`adafuse.engine.metrics.evaluate_by_condition`)."""
     results = detect_dataset(model, dataset, proposals, device, max_images, progress)
     return dict(evaluate_by_condition(results, iou_threshold,
                                       conditions=dataset_conditions(dataset)))

@@ -68,7 +68,7 @@ from adafuse.engine.experts_io import (
     shared_proposals,
 )
 from adafuse.engine.fused_eval import MethodResults, detect_all
-from adafuse.engine.simple_eval import evaluate_by_condition
+from adafuse.engine.metrics import evaluate_by_condition
 from adafuse.engine.train_expert import CHECKPOINT_NAME, dataset_conditions
 from adafuse.fusion import gate_weights, mixture_nll
 from adafuse.ops import RegionSampler, SlidingWindowProposals
@@ -254,11 +254,14 @@ class TrainFusionResult:
 
 def frames_report(res: MethodResults) -> list[dict[str, Any]]:
     """Per-frame JSON records: detections ``[x1, y1, x2, y2, score]`` with their expert
-    weights, the frame's mean weight per modality, sensors present."""
+    weights (``detection_weights`` rows in ``modalities`` order), the frame's mean weight per
+    modality, sensors present."""
     out = []
     for f in res.frames:
         out.append({
             "image_id": f.image_id, "sequence": f.sequence, "frame_index": f.frame_index,
+            # The order of each detection_weights row (JSON objects are written key-sorted).
+            "modalities": list(res.modalities),
             "condition": f.condition, "present": dict(zip(res.modalities, f.present,
                                                           strict=True)),
             "frame_weights": {m: (None if math.isnan(float(w)) else float(w))

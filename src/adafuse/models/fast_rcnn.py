@@ -74,6 +74,7 @@ class FastRCNNHead(nn.Module):
             )
         self.in_channels = in_channels
         self.spatial_scale = float(spatial_scale)
+        self._distinct_memo: tuple[list, tuple[Tensor, Tensor]] | None = None
         self.pool_size = int(pool_size)
         self.num_classes = int(num_classes)
         if conv_channels is not None:
@@ -160,9 +161,23 @@ class FastRCNNHead(nn.Module):
             rows.append(torch.cat([torch.full_like(q[:, :1], i), q], dim=1))
         return torch.cat(rows)
 
-    def _forward_distinct(self, feature_map: Tensor, boxes: Sequence[Tensor]) -> HeadOutput:
-        """`forward` in eval mode computed once per distinct quantized RoI: the same numbers
-        (pooling and every later layer see identical inputs), several times faster."""
+    def distinct_rois(self, boxes: Sequence[Tensor]) -> tuple[Tensor, Tensor]:
+        """(U, 5) int64 distinct `quantized_rois` rows (sorted) and the (R,) row of each box.
+
+        Memoised on the box tensors themselves (identity and in-place version): evaluation
+        passes the same window tensor for every frame of a size."""
+        if any(b.is_inference() for b in boxes):  # inference tensors have no version
+            return self._distinct_rois(boxes)
+        stamp = [(b, b._version) for b in boxes]
+        memo = self._distinct_memo
+        if memo is not None and len(memo[0]) == len(stamp) and all(
+                a is b and va == vb for (a, va), (b, vb) in zip(memo[0], stamp, strict=True)):
+            return memo[1]
+        result = self._distinct_rois(boxes)
+        self._distinct_memo = (stamp, result)
+        return result
+
+    def _distinct_rois(self, boxes: Sequence[Tensor]) -> tuple[Tensor, Tensor]:
         keys = self.quantized_rois(boxes)
         if keys.numel() and (keys.min() < 0 or keys[:, 1:].max() >= 1 << 12):
             distinct, inverse = torch.unique(keys, dim=0, return_inverse=True)
@@ -175,6 +190,12 @@ class FastRCNNHead(nn.Module):
             distinct_packed, inverse = torch.unique(packed, return_inverse=True)
             distinct = torch.stack([(distinct_packed >> (12 * (4 - c))) & 0xFFF if c else
                                     distinct_packed >> 48 for c in range(5)], dim=1)
+        return distinct, inverse
+
+    def _forward_distinct(self, feature_map: Tensor, boxes: Sequence[Tensor]) -> HeadOutput:
+        """`forward` in eval mode computed once per distinct quantized RoI: the same numbers
+        (pooling and every later layer see identical inputs), several times faster."""
+        distinct, inverse = self.distinct_rois(boxes)
         # Boxes that round back to exactly those cells (q / scale * scale == q up to rounding).
         reps = distinct[:, 1:].to(torch.float32) / self.spatial_scale
         per_image = [reps[distinct[:, 0] == i] for i in range(len(boxes))]

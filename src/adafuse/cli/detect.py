@@ -1,0 +1,91 @@
+"""``adafuse detect``: run a trained or shipped model over a dataset split or image folder."""
+
+from __future__ import annotations
+
+import argparse
+
+from .common import HelpFormatter, positive_float, positive_int
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "detect",
+        help="detect people with a shipped or trained model; COCO results, frames, video",
+        description="Run a model over the frames of a dataset folder (annotations.json; one "
+        "split) or a plain folder (DIR/rgb/NAME.png and DIR/depth/NAME.png, 16-bit "
+        "millimetres, paired by name; a missing file is a missing sensor). Writes "
+        "results.json (COCO results with the gate weights of every detection), frames.json, "
+        "annotated frames and an MP4 (GIF where MP4 cannot be written) into --out. Models: "
+        "a shipped model name (e.g. mode-rgbd-cifarnet), a shipped model folder, or a "
+        "train-expert / train-fusion run folder.",
+        formatter_class=HelpFormatter,
+    )
+    p.add_argument("--model", required=True, metavar="NAME_OR_PATH",
+                   help="shipped model name or model / run folder")
+    p.add_argument("--input", required=True, metavar="DIR",
+                   help="dataset folder (with annotations.json) or folder with rgb/ and depth/")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="output folder (default: detections/<input name>-<model name>); never "
+                   "overwritten without --overwrite")
+    p.add_argument("--split", default="test", help="dataset split (dataset inputs only)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing --out that holds an earlier detect output")
+    p.add_argument("--max-frames", type=positive_int, default=None,
+                   help="only the first N frames (default: all)")
+    p.add_argument("--score-threshold", type=float, default=0.05,
+                   help="keep detections above this fused score")
+    p.add_argument("--draw-threshold", type=float, default=0.3,
+                   help="draw detections scoring at least this (results.json has all)")
+    p.add_argument("--fps", type=positive_float, default=10.0, help="video frame rate")
+    p.add_argument("--video-format", choices=("mp4", "gif"), default="mp4",
+                   help="mp4 (falls back to gif where OpenCV cannot write it) or gif")
+    p.add_argument("--no-frames", action="store_true", help="do not write annotated frames")
+    p.add_argument("--no-video", action="store_true", help="do not write a video")
+    p.add_argument("--reference", action="store_true",
+                   help="use the evaluation's region path (torchvision roi_pool on every "
+                   "window) instead of the fast one; same detections, slower")
+    p.add_argument("--threads", type=positive_int, default=None,
+                   help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    import torch
+
+    from adafuse.deploy.detector import Detector
+    from adafuse.deploy.run import detect_to_folder
+    from adafuse.deploy.sources import open_source
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    detector = Detector.load(args.model, device=args.device,
+                             score_threshold=args.score_threshold, fast=not args.reference,
+                             color_order="bgr")
+    source = open_source(args.input, args.split)
+    out = Path(args.out) if args.out else (
+        Path("detections") / f"{Path(args.input).resolve().name}-{detector.name}")
+    missing = [s for s in detector.sensors if s not in source.sensors]
+    if missing:
+        print(f"note: {source.root} has no {', '.join(missing)} images; "
+              + ("the model renormalises over the sensors present" if detector.model.method
+                 in ("mode", "switching", "average") else "this model cannot run without them"))
+    summary = detect_to_folder(detector, source, out, overwrite=args.overwrite,
+                               max_frames=args.max_frames, draw_threshold=args.draw_threshold,
+                               write_frames=not args.no_frames, write_video=not args.no_video,
+                               video_format=args.video_format, fps=args.fps,
+                               progress=not args.quiet)
+    stages = "  ".join(f"{k} {1000 * v:.1f}" for k, v in summary.mean_timings.items())
+    print(f"{summary.frames} frames, {summary.detections} detections, "
+          f"{summary.frames_per_second:.1f} frames/s with reading and drawing; mean ms per "
+          f"frame: {stages}")
+    if summary.skipped:
+        print(f"{summary.skipped} frames without detections: the model could not run there")
+    videos = ", ".join(str(v) for v in summary.videos)
+    print(f"wrote {out}/results.json, frames.json, run.json"
+          + (f", annotated frames in {out}/frames" if not args.no_frames else "")
+          + (f", {videos}" if videos else ""))
+    return 0

@@ -1,0 +1,211 @@
+"""The robustness benchmark (adafuse.engine.robustness, `adafuse robustness`) on a tiny bench."""
+
+import csv
+import json
+import math
+import shutil
+
+import cv2
+import numpy as np
+import pytest
+
+from adafuse.cli import main as cli_main
+from adafuse.core.errors import AdafuseError
+from adafuse.engine.evaluate import SensorDrop, evaluate_runs
+from adafuse.engine.robustness import (
+    DROPOUT_FRACTIONS,
+    BenchGroup,
+    Cell,
+    choose_frames,
+    dropout_stretches,
+    load_bench,
+    parse_severities,
+    plan_cells,
+    resolve_corruptions,
+    robustness_metrics,
+    run_robustness,
+    sensor_drops,
+)
+from adafuse.engine.train_expert import build_train_config, train_expert
+from adafuse.engine.train_fusion import build_fusion_config, train_fusion
+
+
+def test_metrics_on_hand_numbers():
+    m = robustness_metrics(0.5, {"a": {1: 0.4, 2: 0.2}, "b": {1: 0.3, 2: 0.3, 3: 0.3}})
+    assert m["P"] == 0.5
+    assert m["mPC"] == pytest.approx(0.3)  # mean of the per-corruption means 0.3 and 0.3
+    assert m["rPC"] == pytest.approx(0.6)
+    # Each corruption weighs the same, whatever its number of severities.
+    m = robustness_metrics(0.8, {"a": {1: 0.6}, "b": {1: 0.2, 2: 0.0, 3: 0.1, 4: 0.1}})
+    assert m["mPC"] == pytest.approx((0.6 + 0.1) / 2)
+    assert m["rPC"] == pytest.approx(0.35 / 0.8)
+    # Undefined APs are left out; no clean AP, no rPC.
+    m = robustness_metrics(0.4, {"a": {1: float("nan"), 2: 0.2}})
+    assert m["mPC"] == pytest.approx(0.2) and m["rPC"] == pytest.approx(0.5)
+    m = robustness_metrics(0.0, {"a": {1: 0.0}})
+    assert m["mPC"] == 0.0 and math.isnan(m["rPC"])
+
+
+def test_parse_severities():
+    assert parse_severities("1-5") == (1, 2, 3, 4, 5)
+    assert parse_severities("5,1,3") == (1, 3, 5)
+    assert parse_severities("2") == (2,)
+    for bad in ("0-3", "x", "6", ""):
+        with pytest.raises(AdafuseError, match="--severities"):
+            parse_severities(bad)
+
+
+def test_dropout_stretches_and_sensor_drops():
+    for fraction in DROPOUT_FRACTIONS:
+        spans = dropout_stretches(fraction, count=3, rng=np.random.default_rng(1))
+        assert len(spans) == 3
+        assert sum(b - a for a, b in spans) == pytest.approx(fraction)
+        flat = [x for span in spans for x in span]
+        assert flat == sorted(flat) and flat[0] >= 0 and flat[-1] <= 1
+    mods = ["rgb", "depth", "flow", "rgb+depth"]
+    # A missing sensor removes every modality that reads it: flow comes from the camera.
+    assert sensor_drops(Cell("missing_depth"), mods, seed=0) == [
+        SensorDrop("depth", 0.0, 1.0), SensorDrop("rgb+depth", 0.0, 1.0)]
+    assert {d.modality for d in sensor_drops(Cell("missing_rgb"), mods, seed=0)} == {
+        "rgb", "flow", "rgb+depth"}
+    assert {d.modality for d in sensor_drops(Cell("missing_flow"), mods, seed=0)} == {"flow"}
+    a = sensor_drops(Cell("dropout_depth", 4), mods, seed=0)
+    assert a == sensor_drops(Cell("dropout_depth", 4), mods, seed=0)  # deterministic
+    assert a != sensor_drops(Cell("dropout_depth", 4), mods, seed=1)
+    assert sum(d.end - d.start for d in a if d.modality == "depth") == pytest.approx(
+        DROPOUT_FRACTIONS[3])
+    assert sensor_drops(Cell("fog", 2), mods, seed=0) == []
+
+
+def test_plan_and_resolve():
+    g = BenchGroup(seed=0, arch="cifarnet", runs=(), modalities=("rgb", "depth"))
+    assert g.sensors == ("rgb", "depth")
+    names = resolve_corruptions(["fog", "sensors", "fog"], [g])
+    assert names == ["fog", "missing_rgb", "dropout_rgb", "missing_depth", "dropout_depth"]
+    cells = plan_cells(names, (1, 3), g)
+    assert [c.key for c in cells] == ["clean", "fog@1", "fog@3", "missing_rgb", "dropout_rgb@1",
+                                      "dropout_rgb@3", "missing_depth", "dropout_depth@1",
+                                      "dropout_depth@3"]
+    assert len(resolve_corruptions(["default"], [g])) == 15 + 4
+    with pytest.raises(AdafuseError, match="unknown 'snow'"):
+        resolve_corruptions(["snow"], [g])
+    with pytest.raises(AdafuseError, match="no run of the benchmark uses 'flow'"):
+        resolve_corruptions(["missing_flow"], [g])
+
+
+def test_choose_frames():
+    # 2 groups: 10 cells at 2 s per frame and 10 at 1 s: 30 s per frame per cell set.
+    assert choose_frames(budget_s=300, cells_per_group=[10, 10], seconds_per_frame=[2, 1],
+                         available=200) == 10
+    assert choose_frames(budget_s=1e6, cells_per_group=[10], seconds_per_frame=[1],
+                         available=200) == 200
+    assert choose_frames(budget_s=1, cells_per_group=[10], seconds_per_frame=[1],
+                         available=200) == 2
+
+
+@pytest.fixture(scope="module")
+def bench(tiny_data, tmp_path_factory):
+    """A benchmark folder as `adafuse benchmark` writes it: rgb and depth CifarNet experts
+    (2 steps each), MoDE, late and average fusion of them, one group."""
+    root = tmp_path_factory.mktemp("bench")
+    data = root / "data"
+    shutil.copytree(tiny_data, data)
+    base = root / "runs" / "seed0" / "cifarnet"
+    for mod in ("rgb", "depth"):
+        train_expert(build_train_config(data=str(data), modality=mod, arch="cifarnet",
+                                        out=str(base / mod), iters=2, val_every=0, workers=0,
+                                        test_eval=False, progress=False))
+    for method in ("mode", "late", "average"):
+        train_fusion(build_fusion_config(
+            data=str(data), method=method, experts=[str(base / "rgb"), str(base / "depth")],
+            out=str(base / f"{method}-rgbd"), iters=2, val_every=0, checkpoint_every=2,
+            workers=0, test_eval=False, progress=False))
+    runs = [f"runs/seed0/cifarnet/{n}" for n in ("rgb", "depth", "mode-rgbd", "late-rgbd",
+                                                  "average-rgbd")]
+    (root / "benchmark.json").write_text(json.dumps(
+        {"data": str(data), "groups": [{"seed": 0, "arch": "cifarnet", "runs": runs}]}))
+    return root
+
+
+CORR = ["fog", "holes_edges", "missing_depth", "dropout_depth"]
+
+
+def test_run_writes_reports_and_resumes(bench, tmp_path):
+    out = tmp_path / "rob"
+    logs = []
+    res = run_robustness(bench=bench, out=out, corruptions=CORR, severities=(1,),
+                         max_images=1, progress=False, log=logs.append)
+    # clean, fog@1, holes_edges@1, missing_depth, dropout_depth@1
+    assert len(res.computed) == 5 and not res.reused
+    assert {p.name for p in res.files} == {"robustness.md", "robustness.json", "robustness.csv",
+                                           "robustness.png"}
+    methods = ["mode-rgbd", "mode-rgbd/switching", "late-rgbd", "average-rgbd", "expert:rgb",
+               "expert:depth"]
+    assert list(res.summary) == methods
+    md = (out / "robustness.md").read_text()
+    assert "| method | P | mPC | rPC |" in md and "1 of 2 frames per cell" in md
+    for name in (*methods, "### fog", "### holes_edges", "### dropout_depth"):
+        assert name in md
+    report = json.loads((out / "robustness.json").read_text())
+    assert set(report["methods"]) == set(methods)
+    for s in report["methods"].values():
+        assert {"P", "mPC", "rPC", "mPC_rgb", "mPC_depth", "missing_depth",
+                "mean_dropout_depth"} <= set(s["metrics"])
+    with open(out / "robustness.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 5 * len(methods)
+    png = cv2.imread(str(out / "robustness.png"))
+    assert png is not None and png.shape[0] > 200 and png.shape[1] > 400
+
+    # A missing sensor reaches the fusion as missing: late fusion and the depth expert get no
+    # input, MoDE and average renormalise over the sensors present.
+    cell = json.loads((out / "cells" / "seed0-cifarnet" / "missing_depth.json").read_text())
+    m = cell["methods"]
+    assert m["late-rgbd"]["frames_without_input"] == cell["frames"] == 1
+    assert m["expert:depth"]["frames_without_input"] == 1
+    assert m["mode-rgbd"]["frames_without_input"] == 0
+
+    # Resume: nothing is recomputed; more severities add only their cells.
+    again = run_robustness(bench=bench, out=out, corruptions=CORR, severities=(1,),
+                           max_images=1, progress=False, log=logs.append)
+    assert not again.computed and len(again.reused) == 5
+    more = run_robustness(bench=bench, out=out, corruptions=["fog"],
+                          severities=(1, 2), max_images=1, progress=False, log=logs.append)
+    assert more.computed == ["seed0-cifarnet/fog@2"]
+
+    # The command line reuses the same cells.
+    assert cli_main(["robustness", "--bench", str(bench), "--out", str(out), "--corruptions",
+                     *CORR, "--severities", "1", "--max-images", "1", "--quiet"]) == 0
+
+
+def test_missing_sensor_is_missing_not_zeros(bench):
+    data, groups = load_bench(bench)
+    runs = [r for r in groups[0].runs if r.name in ("rgb", "depth", "mode-rgbd", "average-rgbd")]
+    drops = sensor_drops(Cell("missing_depth"), groups[0].modalities, seed=0)
+    _, frames = evaluate_runs(runs, data=data, drops=drops, progress=False, variants=False)
+    rgb = [f["detections"] for f in frames["expert:rgb"]]
+    for name in ("mode-rgbd", "average-rgbd"):
+        # With depth missing the fusion is the RGB expert alone, exactly.
+        assert [f["detections"] for f in frames[name]] == rgb
+        assert all(f["frame_weights"]["depth"] == 0.0 for f in frames[name])
+        assert all(f["present"] == {"rgb": True, "depth": False} for f in frames[name])
+
+    # A black depth image instead (a plain-function hook) is an input the gate weighs.
+    def zeros(source, raw, image_id):
+        return np.zeros_like(raw) if source == "depth" else raw
+
+    _, frames = evaluate_runs(runs, data=data, progress=False, variants=False, corruption=zeros)
+    assert all(f["frame_weights"]["depth"] > 0 for f in frames["mode-rgbd"])
+
+
+def test_bench_errors(tmp_path):
+    with pytest.raises(AdafuseError, match="no benchmark.json"):
+        load_bench(tmp_path)
+    (tmp_path / "benchmark.json").write_text(json.dumps({"data": "x", "groups": []}))
+    with pytest.raises(AdafuseError, match="non-empty 'groups'"):
+        load_bench(tmp_path)
+    (tmp_path / "benchmark.json").write_text(json.dumps(
+        {"data": "x", "groups": [{"seed": 0, "arch": "cifarnet", "runs": ["runs/nope"]}]}))
+    with pytest.raises(AdafuseError, match="has no config.json"):
+        load_bench(tmp_path)
+    assert cli_main(["robustness", "--list"]) == 0
