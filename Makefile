@@ -15,13 +15,13 @@ $(STAMP): pyproject.toml
 ## venv: create .venv with adafuse and its dependencies (nothing else)
 venv: $(STAMP)
 
-## demo: dataset, every expert and fusion, evaluation and report into demo/ (~15 min, 2 cores)
+## demo: dataset, every expert and fusion, evaluation and report into demo/ (~9 min, 2 cores)
 demo: $(STAMP)
 	$(BIN)/adafuse demo --out demo
 
 ## demo-quick: the same at a smaller size into demo-quick/ (~3 min)
 demo-quick: $(STAMP)
-	$(BIN)/adafuse demo --quick --out demo-quick
+	$(BIN)/adafuse demo --quick
 
 ## test: run the test suite (and ruff)
 test: $(STAMP)

@@ -16,7 +16,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "demo",
         help="build a small InOutDoor-Sim, train every expert and fusion, evaluate, and "
-        "write a report (about 15 minutes on 2 CPU cores; --quick about 3)",
+        "write a report (about 9 minutes on 2 CPU cores; --quick about 3)",
         description="The paper's experiment end to end on a small InOutDoor-Sim: generate "
         "the dataset into OUT/inoutdoor-sim, run `adafuse benchmark` with one seed into "
         "OUT/benchmark (RGB, depth and flow CifarNet experts; for RGB-D and RGB-D-OF "
@@ -25,7 +25,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "again reuses what is already there.",
         formatter_class=HelpFormatter,
     )
-    p.add_argument("--out", default="demo", help="output folder")
+    p.add_argument("--out", default=None,
+                   help="output folder (default: demo, or demo-quick with --quick)")
     p.add_argument("--quick", action="store_true", help="the smaller, faster variant")
     p.add_argument("--seed", type=non_negative_int, default=0,
                    help="seed of the generated dataset")
@@ -38,7 +39,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from adafuse.engine.demo import run_demo
 
-    done = run_demo(args.out, quick=args.quick, jobs=args.jobs, seed=args.seed,
+    out = args.out or ("demo-quick" if args.quick else "demo")
+    done = run_demo(out, quick=args.quick, jobs=args.jobs, seed=args.seed,
                     device=args.device, progress=not args.quiet,
                     command=args.command_line)
     secs = done["seconds"]
