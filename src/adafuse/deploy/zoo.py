@@ -312,37 +312,15 @@ def _expert_proposals(cfg: Any) -> ProposalSettings:
 
 def _load_run(folder: Path) -> ShippedModel:
     # Imported here: run folders need the training engine's config readers, shipped models not.
-    from adafuse.engine.checkpoint import load_weights
-    from adafuse.engine.experts_io import check_compatible, load_expert_run
+    from adafuse.engine.experts_io import load_expert_run, load_fusion_head, read_run_config
 
-    path = folder / "config.json"
-    try:
-        cfg = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise AdafuseError(f"{path}: cannot read the run config ({exc})") from None
+    kind, cfg = read_run_config(folder)
     source = {"run": str(folder.resolve())}
-    if "method" in cfg and "experts" in cfg:
+    if kind == "fusion":
         runs = [load_expert_run(e) for e in cfg["experts"]]
-        check_compatible(runs)
-        recorded = cfg.get("expert_weights_sha256")
-        if recorded and [r.weights_sha256 for r in runs] != list(recorded):
-            changed = [str(r.run_dir) for r, d in zip(runs, recorded, strict=False)
-                       if r.weights_sha256 != d]
-            raise AdafuseError(f"{path}: expert weights changed since this fusion was trained "
-                               f"({', '.join(changed)}); its gate fits the old experts")
         method = str(cfg["method"])
         experts = [r.model.eval() for r in runs]
-        c, p, _ = experts[0].feature_shape
-        head = build_fusion_head(method, runs[0].config.arch, len(runs), c, p)
-        if head is not None:
-            weights = folder / "model.safetensors"
-            state, _ = load_weights(weights)
-            try:
-                head.load_state_dict(state)
-            except (RuntimeError, KeyError) as exc:
-                raise AdafuseError(f"{weights}: does not fit a {method} head "
-                                   f"({str(exc).splitlines()[0]})") from None
-            head.eval()
+        head = load_fusion_head(folder, cfg, runs)
         first = runs[0].config
         flow_runs = [r for r in runs if get_modality(r.modality).needs_flow]
         flow = FlowSettings(method=flow_runs[0].config.flow_method if flow_runs else "auto")
@@ -353,15 +331,13 @@ def _load_run(folder: Path) -> ShippedModel:
                             box_source=str(cfg.get("box_source", "gated")), scale=first.scale,
                             proposals=_expert_proposals(first), flow=flow,
                             info={"source": source}, source=folder)
-    if "modality" in cfg and "arch" in cfg:
-        run = load_expert_run(folder)
-        return ShippedModel(name=folder.name, arch=run.config.arch,
-                            modalities=(run.modality,), experts=[run.model.eval()],
-                            method=None, fusion_head=None, scale=run.config.scale,
-                            proposals=_expert_proposals(run.config),
-                            flow=FlowSettings(method=run.config.flow_method),
-                            info={"source": source}, source=folder)
-    raise AdafuseError(f"{path}: neither a train-expert nor a train-fusion run config")
+    run = load_expert_run(folder)  # read_run_config: an expert run
+    return ShippedModel(name=folder.name, arch=run.config.arch,
+                        modalities=(run.modality,), experts=[run.model.eval()],
+                        method=None, fusion_head=None, scale=run.config.scale,
+                        proposals=_expert_proposals(run.config),
+                        flow=FlowSettings(method=run.config.flow_method),
+                        info={"source": source}, source=folder)
 
 
 def load_model(path_or_name: str | os.PathLike[str]) -> ShippedModel:

@@ -11,7 +11,6 @@ sensor is missing for every method.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -22,9 +21,14 @@ from adafuse.core.errors import AdafuseError
 from adafuse.data.loader import RawCorruption, load_dataset_index
 from adafuse.data.multimodal import MultiModalDataset, MultiModalSample
 from adafuse.detector import FusedDetector
-from adafuse.engine.checkpoint import load_weights
 from adafuse.engine.common import resolve_device
-from adafuse.engine.experts_io import ExpertRun, load_expert_run, shared_proposals
+from adafuse.engine.experts_io import (
+    ExpertRun,
+    load_expert_run,
+    load_fusion_head,
+    read_run_config,
+    shared_proposals,
+)
 from adafuse.engine.fused_eval import detect_all
 from adafuse.engine.metrics import evaluate_by_condition
 from adafuse.engine.train_expert import dataset_conditions
@@ -63,19 +67,6 @@ def parse_sensor_drop(text: str) -> SensorDrop:
     if not 0 <= a < b <= 1:
         raise AdafuseError(f"--drop-sensor {text!r}: need 0 <= START < END <= 1")
     return SensorDrop(mod, a, b)
-
-
-def _run_kind(run_dir: Path) -> str:
-    path = run_dir / "config.json"
-    try:
-        cfg = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise AdafuseError(f"{path}: cannot read the run config ({exc})") from None
-    if "method" in cfg and "experts" in cfg:
-        return "fusion"
-    if "modality" in cfg and "arch" in cfg:
-        return "expert"
-    raise AdafuseError(f"{path}: neither a train-expert nor a train-fusion run config")
 
 
 def _sequence_positions(dataset: MultiModalDataset) -> list[float]:
@@ -133,23 +124,17 @@ def evaluate_runs(
     named_experts: dict[str, ExpertRun] = {}
     fused = {}
     for d in dirs:
-        if _run_kind(d) == "expert":
+        kind, cfg = read_run_config(d)
+        if kind == "expert":
             r = expert(d)
             if r.modality in named_experts and named_experts[r.modality] is not r:
                 raise AdafuseError(f"{d}: a second {r.modality} expert; evaluate one expert "
                                    "per modality at a time")
             named_experts[r.modality] = r
             continue
-        cfg = json.loads((d / "config.json").read_text())
         runs = [expert(e) for e in cfg["experts"]]
-        state, _ = load_weights(d / "model.safetensors")
-        det = build_fused_detector(cfg["method"], runs, cfg.get("box_source", "gated"))
-        if det.fusion_head is not None:
-            try:
-                det.fusion_head.load_state_dict(state)
-            except (RuntimeError, KeyError) as exc:
-                raise AdafuseError(f"{d / 'model.safetensors'}: does not fit a "
-                                   f"{cfg['method']} head ({str(exc).splitlines()[0]})") from None
+        det = build_fused_detector(cfg["method"], runs, cfg.get("box_source", "gated"),
+                                   fusion_head=load_fusion_head(d, cfg, runs))
         name = d.name
         if name in fused:
             name = str(d)

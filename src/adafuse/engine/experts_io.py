@@ -1,19 +1,26 @@
-"""Loading trained expert runs (the output folders of ``adafuse train-expert``)."""
+"""Loading trained runs: expert runs (``adafuse train-expert``) and the trained fusion heads of
+``adafuse train-fusion`` runs."""
 
 from __future__ import annotations
 
 import hashlib
+import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
+
+from torch import nn
 
 from adafuse.core.errors import AdafuseError
 from adafuse.data.modalities import get_modality
+from adafuse.detector import build_fusion_head
 from adafuse.engine.checkpoint import load_weights
 from adafuse.engine.train_expert import TrainExpertConfig, build_proposals, config_from_run
 from adafuse.models import FastRCNNExpert, build_expert
 from adafuse.ops import SlidingWindowProposals
 
-__all__ = ["ExpertRun", "check_compatible", "load_expert_run", "shared_proposals"]
+__all__ = ["ExpertRun", "check_compatible", "load_expert_run", "load_fusion_head",
+           "read_run_config", "shared_proposals"]
 
 WEIGHTS_NAME = "model.safetensors"
 
@@ -78,3 +85,47 @@ def check_compatible(runs: list[ExpertRun]) -> None:
 def shared_proposals(runs: list[ExpertRun], image_height: int) -> SlidingWindowProposals:
     """The sliding windows all (compatible) experts were trained with."""
     return build_proposals(runs[0].config, image_height)
+
+
+def read_run_config(run_dir: str | Path) -> tuple[str, dict[str, Any]]:
+    """('expert' or 'fusion', the saved config) of a run folder; AdafuseError naming the file
+    if it is unreadable or neither kind."""
+    path = Path(run_dir) / "config.json"
+    try:
+        cfg = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise AdafuseError(f"{path}: cannot read the run config ({exc})") from None
+    if "method" in cfg and "experts" in cfg:
+        return "fusion", cfg
+    if "modality" in cfg and "arch" in cfg:
+        return "expert", cfg
+    raise AdafuseError(f"{path}: neither a train-expert nor a train-fusion run config")
+
+
+def load_fusion_head(run_dir: str | Path, cfg: dict[str, Any], runs: list[ExpertRun]
+                     ) -> nn.Module | None:
+    """The trained fusion head of the train-fusion run ``run_dir`` (``cfg`` its config) over
+    the loaded expert ``runs``, in eval mode; None for ``average``. Refuses experts whose
+    weights changed since the head was trained (its gate fits the old ones)."""
+    run_dir = Path(run_dir)
+    check_compatible(runs)
+    recorded = cfg.get("expert_weights_sha256")
+    if recorded and [r.weights_sha256 for r in runs] != list(recorded):
+        changed = [str(r.run_dir) for r, d in zip(runs, recorded, strict=False)
+                   if r.weights_sha256 != d]
+        raise AdafuseError(f"{run_dir / 'config.json'}: expert weights changed since this "
+                           f"fusion was trained ({', '.join(changed)}); its gate fits the old "
+                           "experts")
+    method = str(cfg["method"])
+    c, p, _ = runs[0].model.feature_shape
+    head = build_fusion_head(method, runs[0].config.arch, len(runs), c, p)
+    if head is None:
+        return None
+    weights = run_dir / WEIGHTS_NAME
+    state, _ = load_weights(weights)
+    try:
+        head.load_state_dict(state)
+    except (RuntimeError, KeyError) as exc:
+        raise AdafuseError(f"{weights}: does not fit a {method} head "
+                           f"({str(exc).splitlines()[0]})") from None
+    return head.eval()
