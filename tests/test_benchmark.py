@@ -50,6 +50,17 @@ def test_plan_of_one_seed_and_arch(tmp_path):
     assert {j.settings["seed"] for j in two} == {0, 1}
 
 
+def test_plan_without_augmentation_turns_every_part_off(tmp_path):
+    from adafuse.engine.train_expert import build_train_config, training_augmentation
+
+    for augment in (True, False):
+        jobs = plan_jobs(BenchmarkConfig(data=str(tmp_path), out=str(tmp_path / "b"),
+                                         modalities=("rgb", "depth"), augment=augment))[0]
+        for job in (j for j in jobs if j.kind == "expert"):
+            cfg = build_train_config(**job.settings)
+            assert (training_augmentation(cfg) is None) is (not augment)
+
+
 def test_plan_rejects_a_stacked_or_unknown_modality(tmp_path):
     for bad in (("rgb+depth", "flow"), ("rgb", "sonar"), ("rgb", "rgb")):
         with pytest.raises(AdafuseError, match="modalities"):

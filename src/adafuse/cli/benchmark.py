@@ -52,6 +52,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="resize factor of all images (e.g. 0.5 for faster CPU training)")
     p.add_argument("--no-channel-fusion", action="store_true",
                    help="skip the channel (early) fusion experts")
+    p.add_argument("--no-augment", action="store_true",
+                   help="train the experts without flips and colour jitter (the release's "
+                   "setting; train-expert --no-augment)")
     p.add_argument("--jobs", type=positive_int, default=2,
                    help="runs trained at once (the CPU threads are shared between them)")
     p.add_argument("--max-test-images", type=non_negative_int, default=0,
@@ -70,7 +73,8 @@ def run(args: argparse.Namespace) -> int:
         modalities=args.modalities, expert_iters=args.expert_iters,
         fusion_iters=args.fusion_iters, expert_lr=args.expert_lr, fusion_lr=args.fusion_lr,
         scale=args.scale, jobs=args.jobs, channel_fusion=not args.no_channel_fusion,
-        max_test_images=args.max_test_images or None, device=args.device,
+        augment=not args.no_augment, max_test_images=args.max_test_images or None,
+        device=args.device,
         progress=not args.quiet)
     result = run_benchmark(cfg)
     report_benchmark(result, command=args.command_line)

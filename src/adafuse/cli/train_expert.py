@@ -49,6 +49,22 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "random pool (0: uniform background sampling, as in the release)")
     p.add_argument("--hard-negative-pool", type=positive_int, default=512,
                    help="random background windows per image scored to find hard negatives")
+    aug = p.add_argument_group(
+        "augmentation", "training images only; colour jitter touches camera channels (RGB), "
+        "never jet depth or flow, whose colours are measurements; flips negate flow's "
+        "horizontal component")
+    aug.add_argument("--flip", type=float, default=0.5, metavar="P",
+                     help="probability of a horizontal flip")
+    aug.add_argument("--hue-jitter", type=float, default=20.0, metavar="DEG",
+                     help="hue shifted by up to +-DEG degrees")
+    aug.add_argument("--saturation-jitter", type=float, default=0.3, metavar="F",
+                     help="saturation scaled by a factor in [1-F, 1+F]")
+    aug.add_argument("--brightness-jitter", type=float, default=0.25, metavar="F",
+                     help="brightness scaled by a factor in [1-F, 1+F]")
+    aug.add_argument("--contrast-jitter", type=float, default=0.25, metavar="F",
+                     help="contrast scaled by a factor in [1-F, 1+F]")
+    aug.add_argument("--no-augment", action="store_true",
+                     help="train on the images as they are (the release's setting)")
     p.add_argument("--scale", type=positive_float, default=1.0,
                    help="resize factor for all images (e.g. 0.5 for faster CPU training)")
     p.add_argument("--flow-method", default="auto", choices=list(FLOW_METHODS),
@@ -69,7 +85,13 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed, device=args.device, scale=args.scale, val_every=args.val_every,
         checkpoint_every=args.checkpoint_every, log_every=args.log_every, workers=args.workers,
         flow_method=args.flow_method, hard_negative_fraction=args.hard_negative_fraction,
-        hard_negative_pool=args.hard_negative_pool, test_eval=not args.no_test_eval,
+        hard_negative_pool=args.hard_negative_pool,
+        augment_flip=0.0 if args.no_augment else args.flip,
+        augment_hue_degrees=0.0 if args.no_augment else args.hue_jitter,
+        augment_saturation=0.0 if args.no_augment else args.saturation_jitter,
+        augment_brightness=0.0 if args.no_augment else args.brightness_jitter,
+        augment_contrast=0.0 if args.no_augment else args.contrast_jitter,
+        test_eval=not args.no_test_eval,
         max_eval_images=args.max_eval_images, progress=not args.quiet,
     )
     result = train_expert(cfg, resume=args.resume)

@@ -24,6 +24,7 @@ from torch import Tensor
 from torch.utils.data import Dataset
 
 from adafuse.core.errors import AdafuseError
+from adafuse.data.augment import TrainAugmentation
 from adafuse.data.flow import FlowCache, FlowSettings
 from adafuse.data.modalities import FrameContext, get_modality, pixel_means
 
@@ -139,6 +140,10 @@ class DetectionDataset(Dataset):
             folder that the modality's encoder reads instead of the dataset (so every
             registered modality works unchanged); flow of corrupted frames is cached only
             there, never in ``cache_root``. The dataset is never written.
+        augmentation: training augmentation (flips, colour jitter of the camera channels),
+            applied when the dataset is indexed with ``(index, seed)``: the seed fixes the
+            draws, so a resumed run sees the same images. A plain ``index`` is never
+            augmented.
 
     Raises AdafuseError for an unknown split or modality, and for a dataset that lacks the
     modality's files (naming the first missing file).
@@ -155,10 +160,12 @@ class DetectionDataset(Dataset):
         cache_root: str | Path | None = None,
         annotations: dict[str, Any] | None = None,
         corruption: RawCorruption | None = None,
+        augmentation: TrainAugmentation | None = None,
     ) -> None:
         self.root = Path(root)
         self.split = split
         self.corruption = corruption
+        self.augmentation = augmentation
         self.modality_name = modality
         self.modality = get_modality(modality)
         if not 0 < scale <= 4:
@@ -292,7 +299,10 @@ class DetectionDataset(Dataset):
         finally:
             shutil.rmtree(scratch, ignore_errors=True)
 
-    def __getitem__(self, index: int) -> Sample:
+    def __getitem__(self, key: int | tuple[int, int]) -> Sample:
+        """Frame ``key`` (an index), or ``(index, seed)``: the frame augmented with
+        ``self.augmentation`` drawn from ``seed`` (unaugmented when it is None)."""
+        index, seed = key if isinstance(key, tuple) else (key, None)
         img = self.images[index]
         pixels = self.encoded(index)
         h0, w0 = pixels.shape[:2]
@@ -310,17 +320,21 @@ class DetectionDataset(Dataset):
         else:
             w1, h1 = w0, h0
         sx, sy = w1 / w0, h1 / h0
-        image = torch.from_numpy(pixels.astype(np.float32) - self.means).permute(2, 0, 1)
         anns = self.annotations[img["id"]]
-        boxes = torch.tensor(
+        boxes = np.array(
             [[a["bbox"][0], a["bbox"][1], a["bbox"][0] + a["bbox"][2], a["bbox"][1] + a["bbox"][3]]
              for a in anns],
-            dtype=torch.float32,
-        ).reshape(-1, 4)
-        boxes *= torch.tensor([sx, sy, sx, sy], dtype=torch.float32)
+            dtype=np.float32,
+        ).reshape(-1, 4) * np.array([sx, sy, sx, sy], dtype=np.float32)
+        if seed is not None and self.augmentation is not None:
+            pixels, boxes = self.augmentation(
+                pixels, boxes, np.random.default_rng(seed),
+                camera_groups=self.modality.camera_groups,
+                horizontal_motion_channels=self.modality.horizontal_motion_channels)
+        image = torch.from_numpy(pixels.astype(np.float32) - self.means).permute(2, 0, 1)
         return Sample(
             image=image.contiguous(),
-            boxes=boxes,
+            boxes=torch.from_numpy(boxes),
             ignore=torch.tensor([bool(a.get("ignore", False)) for a in anns], dtype=torch.bool),
             distances=torch.tensor([float(a.get("distance_m", 0.0)) for a in anns],
                                    dtype=torch.float32),

@@ -92,12 +92,19 @@ class Modality:
         sources: dataset modalities (keys of ``image["modalities"]``) the encoder reads.
         channels: number of channels it returns (a multiple of 3: means are per BGR group).
         needs_flow: whether it reads `FrameContext.flow_cache` and the previous frame.
+        camera_groups: first channels of the 3-channel groups that are camera colour (BGR),
+            which training may colour-jitter (`adafuse.data.augment`); measurements encoded
+            as colours (jet depth, flow) are left out.
+        horizontal_motion_channels: channels that encode horizontal motion around 128
+            (flow's u), negated when training flips an image.
     """
 
     encode: Encoder
     sources: tuple[str, ...]
     channels: int = 3
     needs_flow: bool = False
+    camera_groups: tuple[int, ...] = ()
+    horizontal_motion_channels: tuple[int, ...] = ()
 
 
 def encode_rgb(ctx: FrameContext) -> np.ndarray:
@@ -156,12 +163,15 @@ def encode_rgb_depth_flow(ctx: FrameContext) -> np.ndarray:
 
 
 MODALITIES: dict[str, Modality] = {
-    "rgb": Modality(encode=encode_rgb, sources=("rgb",)),
+    "rgb": Modality(encode=encode_rgb, sources=("rgb",), camera_groups=(0,)),
     "depth": Modality(encode=encode_depth, sources=("depth",)),
-    "flow": Modality(encode=encode_flow_frame, sources=("rgb",), needs_flow=True),
-    "rgb+depth": Modality(encode=encode_rgb_depth, sources=("rgb", "depth"), channels=6),
+    "flow": Modality(encode=encode_flow_frame, sources=("rgb",), needs_flow=True,
+                     horizontal_motion_channels=(0,)),
+    "rgb+depth": Modality(encode=encode_rgb_depth, sources=("rgb", "depth"), channels=6,
+                          camera_groups=(0,)),
     "rgb+depth+flow": Modality(encode=encode_rgb_depth_flow, sources=("rgb", "depth"),
-                               channels=9, needs_flow=True),
+                               channels=9, needs_flow=True, camera_groups=(0,),
+                               horizontal_motion_channels=(6,)),
 }
 
 

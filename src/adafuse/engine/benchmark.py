@@ -65,6 +65,7 @@ class BenchmarkConfig:
     scale: float = 1.0
     jobs: int = 2
     channel_fusion: bool = True
+    augment: bool = True  # the experts' training augmentation (train-expert's defaults)
     val_images: int = 40  # frames of each run's final validation (its log's val_ap)
     max_test_images: int | None = None
     device: str = "auto"
@@ -133,6 +134,9 @@ def plan_jobs(cfg: BenchmarkConfig) -> tuple[list[Job], list[dict[str, Any]]]:
     data = str(Path(cfg.data).resolve())
     common = {"data": data, "device": cfg.device, "progress": False, "test_eval": False,
               "val_every": 0, "max_eval_images": cfg.val_images}
+    no_augment = {} if cfg.augment else {
+        "augment_flip": 0.0, "augment_hue_degrees": 0.0, "augment_saturation": 0.0,
+        "augment_brightness": 0.0, "augment_contrast": 0.0}
     jobs: list[Job] = []
     groups = []
     for seed in range(cfg.seeds):
@@ -146,7 +150,7 @@ def plan_jobs(cfg: BenchmarkConfig) -> tuple[list[Job], list[dict[str, Any]]]:
                 jobs.append(Job(name=name, kind="expert", iters=cfg.expert_iters, settings={
                     **common, "modality": modality, "arch": arch, "seed": seed,
                     "out": str(root / "runs" / name), "iters": cfg.expert_iters,
-                    "lr": cfg.expert_lr, "scale": cfg.scale}))
+                    "lr": cfg.expert_lr, "scale": cfg.scale, **no_augment}))
                 group.append(f"runs/{name}")
                 return name
 

@@ -18,8 +18,8 @@ from torch.utils.data import DistributedSampler
 
 from adafuse.core.errors import AdafuseError
 
-__all__ = ["CsvLog", "StepBatches", "check_resume", "resolve_device", "run_distributed",
-           "settings_diff", "setup_distributed", "step_seed", "write_json"]
+__all__ = ["CsvLog", "StepBatches", "augment_seed", "check_resume", "resolve_device",
+           "run_distributed", "settings_diff", "setup_distributed", "step_seed", "write_json"]
 
 
 def resolve_device(name: str, local_rank: int = 0) -> torch.device:
@@ -43,22 +43,40 @@ def step_seed(seed: int, step: int, rank: int) -> int:
 
 class StepBatches:
     """Index batches for steps ``start, start + 1, ...`` (infinite): step s takes batch
-    ``s mod steps_per_epoch`` of epoch ``s // steps_per_epoch``'s DistributedSampler order."""
+    ``s mod steps_per_epoch`` of epoch ``s // steps_per_epoch``'s DistributedSampler order.
 
-    def __init__(self, sampler: DistributedSampler, batch_size: int, start: int) -> None:
+    With ``augment_seed`` each entry is ``(index, seed)`` instead, the seed a function of
+    (augment_seed, step, index) that `adafuse.data.loader.DetectionDataset` draws its training
+    augmentation from: the same step always sees the same augmented images."""
+
+    def __init__(self, sampler: DistributedSampler, batch_size: int, start: int,
+                 augment_seed: int | None = None) -> None:
         self.sampler = sampler
         self.batch_size = batch_size
         self.start = start
+        self.augment_seed = augment_seed
         self.steps_per_epoch = len(sampler) // batch_size
 
-    def __iter__(self) -> Iterator[list[int]]:
+    def __iter__(self) -> Iterator[list[int] | list[tuple[int, int]]]:
         epoch, offset = divmod(self.start, self.steps_per_epoch)
         while True:
             self.sampler.set_epoch(epoch)
             order = list(self.sampler)
             for b in range(offset, self.steps_per_epoch):
-                yield order[b * self.batch_size : (b + 1) * self.batch_size]
+                batch = order[b * self.batch_size : (b + 1) * self.batch_size]
+                if self.augment_seed is None:
+                    yield batch
+                else:
+                    step = epoch * self.steps_per_epoch + b
+                    yield [(i, augment_seed(self.augment_seed, step, i)) for i in batch]
             epoch, offset = epoch + 1, 0
+
+
+def augment_seed(seed: int, step: int, index: int) -> int:
+    """The augmentation seed of dataset image ``index`` at ``step`` of a run seeded ``seed``
+    (a different stream from `step_seed`'s)."""
+    return int(np.random.SeedSequence([seed, step, index, 1]).generate_state(1, np.uint64)[0]
+               >> 1)
 
 
 def setup_distributed(device: torch.device) -> tuple[int, int, bool]:

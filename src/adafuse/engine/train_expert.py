@@ -5,7 +5,9 @@ twice the learning rate (Fast R-CNN's ``lr_mult: 2``), CifarNet's conv1 at 1/64*
 ARCH_SOLVER_DEFAULTS), weight decay by architecture (CifarNet
 0.004, GoogLeNet-xxs 0.0002), a step schedule (CifarNet x0.1 every 60000 steps, GoogLeNet-xxs
 x0.96 every 30000). A step is one batch of 2 images per process with 64 sampled regions each
-(128 per batch, 25% foreground). No flipping.
+(128 per batch, 25% foreground). Unlike the release, training images are augmented by default
+(`adafuse.data.augment`: horizontal flips, colour jitter of camera channels only); without it
+the RGB expert learned the training worlds' colours (AP 11.7 on train frames, 1.7 on test).
 
 Reproducibility: the model is initialised from ``seed``; the image order of each epoch is
 DistributedSampler's permutation of ``(seed, epoch)``; before each step the torch generators
@@ -42,6 +44,7 @@ from torch.utils.data import DataLoader, DistributedSampler
 from tqdm import tqdm
 
 from adafuse.core.errors import AdafuseError
+from adafuse.data.augment import TrainAugmentation
 from adafuse.data.flow import FlowSettings
 from adafuse.data.loader import Batch, DetectionDataset, collate_samples, load_dataset_index
 from adafuse.data.modalities import get_modality
@@ -76,6 +79,7 @@ __all__ = [
     "detect_dataset",
     "evaluate_expert",
     "train_expert",
+    "training_augmentation",
     "training_step",
 ]
 
@@ -137,6 +141,12 @@ class TrainExpertConfig:
     # windows, and the trained model's false positives were background at the smallest scale.
     hard_negative_fraction: float = 0.5
     hard_negative_pool: int = 512
+    # Training augmentation (adafuse.data.augment.TrainAugmentation; 0 turns a part off).
+    augment_flip: float = 0.5
+    augment_hue_degrees: float = 20.0
+    augment_saturation: float = 0.3
+    augment_brightness: float = 0.25
+    augment_contrast: float = 0.25
     test_eval: bool = True
     max_eval_images: int | None = None
     progress: bool = True
@@ -183,7 +193,20 @@ def build_train_config(**settings: Any) -> TrainExpertConfig:
     for ok, message in checks:
         if not ok:
             raise AdafuseError(message)
+    try:
+        training_augmentation(cfg)
+    except ValueError as exc:
+        raise AdafuseError(f"bad augmentation setting: {exc}") from None
     return cfg
+
+
+def training_augmentation(cfg: TrainExpertConfig) -> TrainAugmentation | None:
+    """The config's augmentation, or None when every part is off."""
+    aug = TrainAugmentation(flip_probability=cfg.augment_flip,
+                            hue_degrees=cfg.augment_hue_degrees,
+                            saturation=cfg.augment_saturation,
+                            brightness=cfg.augment_brightness, contrast=cfg.augment_contrast)
+    return aug if aug.flip_probability > 0 or aug.changes_colour else None
 
 
 def build_proposals(cfg: TrainExpertConfig, image_height: int) -> SlidingWindowProposals:
@@ -352,8 +375,10 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
         )
     data = load_dataset_index(Path(cfg.data))
     flow = FlowSettings(method=cfg.flow_method)
+    augmentation = training_augmentation(cfg)
     train_ds = DetectionDataset(root=cfg.data, split="train", modality=cfg.modality,
-                                scale=cfg.scale, flow=flow, annotations=data)
+                                scale=cfg.scale, flow=flow, annotations=data,
+                                augmentation=augmentation)
     val_ds = DetectionDataset(root=cfg.data, split="val", modality=cfg.modality,
                               scale=cfg.scale, flow=flow, annotations=data)
     test_ds = (DetectionDataset(root=cfg.data, split="test", modality=cfg.modality,
@@ -399,7 +424,8 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
             f"{cfg.data}: the train split has {len(train_ds)} images, fewer than "
             f"{cfg.images_per_batch} per batch x {world} processes"
         )
-    batches = StepBatches(dist_sampler, cfg.images_per_batch, start)
+    batches = StepBatches(dist_sampler, cfg.images_per_batch, start,
+                          augment_seed=None if augmentation is None else cfg.seed)
     loader = DataLoader(train_ds, batch_sampler=batches, collate_fn=collate_samples,
                         num_workers=cfg.workers, pin_memory=device.type == "cuda")
     net: nn.Module = model
