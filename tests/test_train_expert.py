@@ -1,5 +1,6 @@
 import json
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -225,3 +226,49 @@ def test_ap_per_condition_and_far_people():
     assert res["outdoor"].ap == 0.0 and res["outdoor"].num_gt == 2
     assert res["outdoor_far"].num_gt == 1
     assert res["all"].num_gt == 3
+
+
+def test_init_weights_loads_what_fits_and_reports_the_rest(tmp_path):
+    from adafuse.engine.checkpoint import load_matching_weights, save_weights
+
+    torch.manual_seed(1)
+    source = build_expert("cifarnet", in_channels=3)
+    save_weights(tmp_path / "model.safetensors", source.state_dict(), {"arch": "cifarnet"})
+    torch.manual_seed(2)
+    same = build_expert("cifarnet", in_channels=3)
+    report = load_matching_weights(same, tmp_path)  # a run folder: its model.safetensors
+    assert report["kept"] == [] and report["mismatched"] == {}
+    for name, value in source.state_dict().items():
+        assert torch.equal(same.state_dict()[name], value)
+    # A 6-channel (channel fusion) expert: everything but the first conv fits.
+    torch.manual_seed(3)
+    stacked = build_expert("cifarnet", in_channels=6)
+    before = stacked.state_dict()["backbone.conv1.weight"].clone()
+    report = load_matching_weights(stacked, tmp_path / "model.safetensors")
+    assert report["kept"] == ["backbone.conv1.weight"]
+    assert "backbone.conv1.weight" in report["mismatched"]
+    assert torch.equal(stacked.state_dict()["backbone.conv1.weight"], before)
+    assert torch.equal(stacked.state_dict()["head.cls_score.weight"],
+                       source.state_dict()["head.cls_score.weight"])
+    other = build_expert("googlenet-xxs", in_channels=3)
+    with pytest.raises(AdafuseError, match="is it another architecture"):
+        load_matching_weights(other, tmp_path / "model.safetensors")
+    with pytest.raises(AdafuseError, match="no such weights file"):
+        load_matching_weights(other, tmp_path / "missing.safetensors")
+
+
+def test_training_from_init_weights_records_them(tiny_data, tmp_path):
+    first = train_expert(_cfg(tiny_data, tmp_path / "a", iters=2))
+    assert first.step == 2
+    cfg = _cfg(tiny_data, tmp_path / "b", iters=2, modality="rgb+depth",
+               init_weights=str(tmp_path / "a"))
+    train_expert(cfg)
+    saved = json.loads((tmp_path / "b" / "config.json").read_text())
+    assert saved["init_weights"] == str(tmp_path / "a")
+    assert len(saved["init_weights_sha256"]) == 64
+    assert saved["init_weights_kept"] == ["backbone.conv1.weight"]
+    # Resuming keeps the record without reading the file again.
+    shutil.rmtree(tmp_path / "a")
+    train_expert(replace(cfg, iters=3), resume=True)
+    again = json.loads((tmp_path / "b" / "config.json").read_text())
+    assert again["init_weights_sha256"] == saved["init_weights_sha256"]

@@ -49,6 +49,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "random pool (0: uniform background sampling, as in the release)")
     p.add_argument("--hard-negative-pool", type=positive_int, default=512,
                    help="random background windows per image scored to find hard negatives")
+    p.add_argument("--init-weights", metavar="FILE_OR_RUN", default=None,
+                   help="start from these weights instead of from scratch: a .safetensors "
+                   "file or a train-expert run folder; every tensor that fits by name and "
+                   "shape is loaded (e.g. fine-tune a shipped or simulation-trained expert on "
+                   "your data); the file's sha256 goes into config.json")
     aug = p.add_argument_group(
         "augmentation", "training images only; colour jitter touches camera channels (RGB), "
         "never jet depth or flow, whose colours are measurements; flips negate flow's "
@@ -86,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
         checkpoint_every=args.checkpoint_every, log_every=args.log_every, workers=args.workers,
         flow_method=args.flow_method, hard_negative_fraction=args.hard_negative_fraction,
         hard_negative_pool=args.hard_negative_pool,
+        init_weights=args.init_weights,
         augment_flip=0.0 if args.no_augment else args.flip,
         augment_hue_degrees=0.0 if args.no_augment else args.hue_jitter,
         augment_saturation=0.0 if args.no_augment else args.saturation_jitter,

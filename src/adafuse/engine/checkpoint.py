@@ -41,6 +41,7 @@ __all__ = [
     "atomic_write_bytes",
     "capture_rng_state",
     "load_checkpoint",
+    "load_matching_weights",
     "load_weights",
     "restore_rng_state",
     "save_checkpoint",
@@ -243,3 +244,40 @@ def load_weights(path: str | Path) -> tuple[dict[str, Tensor], dict[str, Any]]:
     if meta.get("adafuse.checkpoint"):
         tensors = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
     return tensors, config
+
+
+def load_matching_weights(model: torch.nn.Module, path: str | Path) -> dict[str, Any]:
+    """Initialise ``model`` from a weights file: every tensor whose name and shape match one of
+    the model's parameters or buffers is copied, the rest of the model keeps its values.
+
+    ``path`` is a safetensors file (`save_weights` output, a checkpoint, or any safetensors
+    state dict with the model's names) or a train-expert run folder (its model.safetensors).
+    Nothing is unpickled. Returns a report: the file, its sha256, the names loaded, the
+    model's names left as they were, and the file's names that did not fit (with shapes).
+    AdafuseError when fewer than half of the model's tensors fit (a file of another
+    architecture shares a few bias shapes by chance; loading just those would be nonsense).
+    """
+    path = Path(path)
+    if path.is_dir():
+        path = path / "model.safetensors"
+    if not path.is_file():
+        raise AdafuseError(f"{path}: no such weights file (give a .safetensors file or a "
+                           "train-expert run folder)")
+    tensors, _ = load_weights(path)
+    own = model.state_dict()
+    loaded = [n for n, v in tensors.items() if n in own and own[n].shape == v.shape]
+    mismatched = {n: f"{tuple(v.shape)} in the file, {tuple(own[n].shape)} here"
+                  for n, v in tensors.items() if n in own and own[n].shape != v.shape}
+    if 2 * len(loaded) < len(own):
+        sample = ", ".join(sorted(tensors)[:3]) or "none"
+        raise AdafuseError(f"{path}: only {len(loaded)} of this model's {len(own)} tensors are "
+                           f"in it with the same name and shape (its first names: {sample}); "
+                           "is it another architecture?")
+    with torch.no_grad():
+        for name in loaded:
+            own[name].copy_(tensors[name].to(own[name].dtype))
+    return {"file": str(path.resolve()),
+            "sha256": hashlib.sha256(path.read_bytes()).hexdigest(),
+            "loaded": sorted(loaded), "kept": sorted(set(own) - set(loaded)),
+            "mismatched": mismatched,
+            "unused": sorted(set(tensors) - set(own))}

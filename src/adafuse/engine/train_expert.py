@@ -50,6 +50,7 @@ from adafuse.data.loader import Batch, DetectionDataset, collate_samples, load_d
 from adafuse.data.modalities import get_modality
 from adafuse.engine.checkpoint import (
     load_checkpoint,
+    load_matching_weights,
     restore_rng_state,
     save_checkpoint,
     save_weights,
@@ -147,6 +148,10 @@ class TrainExpertConfig:
     augment_saturation: float = 0.3
     augment_brightness: float = 0.25
     augment_contrast: float = 0.25
+    # Initial weights (a safetensors file or a train-expert run folder): every tensor that
+    # fits by name and shape, e.g. to fine-tune a shipped or simulation-trained expert on
+    # real data, or to start from converted ImageNet weights. None = from scratch (seeded).
+    init_weights: str | None = None
     test_eval: bool = True
     max_eval_images: int | None = None
     progress: bool = True
@@ -390,7 +395,16 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
 
     # Same initial weights on every rank (DDP also broadcasts rank 0's at wrap time).
     torch.manual_seed(cfg.seed)
-    model = build_expert(cfg.arch, in_channels=train_ds.channels).to(device)
+    model = build_expert(cfg.arch, in_channels=train_ds.channels)
+    if cfg.init_weights is not None and not resume:  # a resumed run reads its checkpoint
+        init = load_matching_weights(model, cfg.init_weights)
+        resolved["init_weights_sha256"] = init["sha256"]
+        resolved["init_weights_kept"] = init["kept"]  # left at their seeded initialisation
+        if main:
+            total = len(init["loaded"]) + len(init["kept"])
+            print(f"initialised {len(init['loaded'])} of {total} tensors from {init['file']}"
+                  + (f"; kept from scratch: {', '.join(init['kept'])}" if init["kept"] else ""))
+    model = model.to(device)
     optimizer = torch.optim.SGD(_param_groups(model, cfg), lr=cfg.lr, momentum=cfg.momentum)
     scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.lr_step,
                                                 gamma=cfg.lr_gamma)
@@ -398,7 +412,7 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
     if resume:
         ckpt = load_checkpoint(ckpt_path)
         check_resume(ckpt.config, cfg.to_dict(), resumable=_RESUMABLE_KEYS,
-                     path_keys={"data", "out"}, path=ckpt_path)
+                     path_keys={"data", "out", "init_weights"}, path=ckpt_path)
         try:
             model.load_state_dict(ckpt.model)
             optimizer.load_state_dict(ckpt.optimizer)
@@ -407,6 +421,8 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
         scheduler.load_state_dict(ckpt.scheduler)
         restore_rng_state(ckpt.rng)
         start = ckpt.step
+        resolved.update({k: ckpt.config[k] for k in ("init_weights_sha256", "init_weights_kept")
+                         if k in ckpt.config})
     if main:
         run_dir.mkdir(parents=True, exist_ok=True)
         write_json(run_dir / "config.json", resolved)
