@@ -272,3 +272,20 @@ def test_training_from_init_weights_records_them(tiny_data, tmp_path):
     train_expert(replace(cfg, iters=3), resume=True)
     again = json.loads((tmp_path / "b" / "config.json").read_text())
     assert again["init_weights_sha256"] == saved["init_weights_sha256"]
+
+
+def test_cli_no_augment_turns_every_part_off(tiny_data, tmp_path, capsys):
+    out = tmp_path / "run"
+    rc = cli_main(["train-expert", "--data", str(tiny_data), "--modality", "rgb", "--arch",
+                   "cifarnet", "--out", str(out), "--iters", "1", "--val-every", "0",
+                   "--no-test-eval", "--workers", "0", "--quiet", "--no-augment",
+                   "--hue-jitter", "90"])
+    assert rc == 0
+    saved = json.loads((out / "config.json").read_text())
+    assert {k: v for k, v in saved.items() if k.startswith("augment_")} == {
+        "augment_flip": 0.0, "augment_hue_degrees": 0.0, "augment_saturation": 0.0,
+        "augment_brightness": 0.0, "augment_contrast": 0.0}
+    rc = cli_main(["train-expert", "--data", str(tiny_data), "--modality", "rgb", "--arch",
+                   "cifarnet", "--out", str(tmp_path / "bad"), "--flip", "2"])
+    assert rc != 0
+    assert "flip_probability must be in [0, 1]" in capsys.readouterr().err
