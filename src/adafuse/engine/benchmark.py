@@ -61,7 +61,10 @@ class BenchmarkConfig:
     expert_iters: int = 2000
     fusion_iters: int = 400
     expert_lr: float = 0.001
-    fusion_lr: float = 0.001
+    # Stage 2 is 400 steps here, not the paper's 2500-10000 at 0.001: at 0.001 the gate barely
+    # leaves uniform in 400 steps (default preset, RGB-D: MoDE AP 7.1 at 0.001, 10.7 at 0.005,
+    # docs/results.md).
+    fusion_lr: float = 0.005
     scale: float = 1.0
     jobs: int = 2
     channel_fusion: bool = True
