@@ -789,6 +789,7 @@ def _figure(path: Path, meta: Mapping[str, Any], cells: Mapping[str, Cell],
                              squeeze=False, sharey=True)
     colours = plt.get_cmap("tab20").colors
     handles = {}
+    highest = 0.0
     for ax, (name, points) in zip(axes.flat, curves.items(), strict=False):
         xs = np.arange(len(points))
         for i, (label, s) in enumerate(summary.items()):
@@ -797,10 +798,13 @@ def _figure(path: Path, meta: Mapping[str, Any], cells: Mapping[str, Cell],
             (line,) = ax.plot(xs, ys, marker="o", ms=3, lw=1.4, color=colours[i % 20],
                               ls="--" if expert else "-", label=label)
             handles.setdefault(label, line)
+            highest = max([highest, *(y for y in ys if np.isfinite(y))])
         ax.set_xticks(xs, [t for t, _ in points])
-        ax.set_ylim(bottom=0)
         ax.set_title(name, fontsize=9)
         ax.grid(alpha=0.3)
+    # Once, after every panel: the panels share y, and a limit set on the first would freeze
+    # the range at that panel's data.
+    axes[0, 0].set_ylim(0, 1.08 * highest + 0.5)
     for ax in axes.flat[len(curves):]:
         ax.set_visible(False)
     for ax in axes[:, 0]:
