@@ -81,7 +81,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from adafuse.engine.train_expert import build_train_config, format_ap_table, train_expert
+    from adafuse.engine.train_expert import (
+        AUGMENTATION_OFF,
+        build_train_config,
+        format_ap_table,
+        train_expert,
+    )
 
     cfg = build_train_config(
         data=args.data, modality=args.modality, arch=args.arch, out=args.out, iters=args.iters,
@@ -92,11 +97,10 @@ def run(args: argparse.Namespace) -> int:
         flow_method=args.flow_method, hard_negative_fraction=args.hard_negative_fraction,
         hard_negative_pool=args.hard_negative_pool,
         init_weights=args.init_weights,
-        augment_flip=0.0 if args.no_augment else args.flip,
-        augment_hue_degrees=0.0 if args.no_augment else args.hue_jitter,
-        augment_saturation=0.0 if args.no_augment else args.saturation_jitter,
-        augment_brightness=0.0 if args.no_augment else args.brightness_jitter,
-        augment_contrast=0.0 if args.no_augment else args.contrast_jitter,
+        **(AUGMENTATION_OFF if args.no_augment else dict(
+            augment_flip=args.flip, augment_hue_degrees=args.hue_jitter,
+            augment_saturation=args.saturation_jitter,
+            augment_brightness=args.brightness_jitter, augment_contrast=args.contrast_jitter)),
         test_eval=not args.no_test_eval,
         max_eval_images=args.max_eval_images, progress=not args.quiet,
     )

@@ -124,6 +124,7 @@ def plan_jobs(cfg: BenchmarkConfig) -> tuple[list[Job], list[dict[str, Any]]]:
     """The training jobs and the evaluation groups (one per seed and architecture: the runs
     evaluated together, paths relative to ``cfg.out``)."""
     from adafuse.data.modalities import MODALITIES
+    from adafuse.engine.train_expert import AUGMENTATION_OFF
 
     if len(set(cfg.modalities)) != len(cfg.modalities) or not cfg.modalities:
         raise AdafuseError(f"--modalities must name distinct modalities, got {cfg.modalities}")
@@ -137,9 +138,7 @@ def plan_jobs(cfg: BenchmarkConfig) -> tuple[list[Job], list[dict[str, Any]]]:
     data = str(Path(cfg.data).resolve())
     common = {"data": data, "device": cfg.device, "progress": False, "test_eval": False,
               "val_every": 0, "max_eval_images": cfg.val_images}
-    no_augment = {} if cfg.augment else {
-        "augment_flip": 0.0, "augment_hue_degrees": 0.0, "augment_saturation": 0.0,
-        "augment_brightness": 0.0, "augment_contrast": 0.0}
+    no_augment = {} if cfg.augment else AUGMENTATION_OFF
     jobs: list[Job] = []
     groups = []
     for seed in range(cfg.seeds):

@@ -72,6 +72,7 @@ from adafuse.ops.proposals import DEFAULT_ASPECT_RATIOS, DEFAULT_STRIDE_FRACTION
 
 __all__ = [
     "ARCH_SOLVER_DEFAULTS",
+    "AUGMENTATION_OFF",
     "TrainExpertConfig",
     "TrainResult",
     "build_proposals",
@@ -203,6 +204,13 @@ def build_train_config(**settings: Any) -> TrainExpertConfig:
     except ValueError as exc:
         raise AdafuseError(f"bad augmentation setting: {exc}") from None
     return cfg
+
+
+# The config settings that turn every part of the training augmentation off (the release's
+# setting: train-expert --no-augment, benchmark --no-augment).
+AUGMENTATION_OFF: dict[str, float] = {
+    "augment_flip": 0.0, "augment_hue_degrees": 0.0, "augment_saturation": 0.0,
+    "augment_brightness": 0.0, "augment_contrast": 0.0}
 
 
 def training_augmentation(cfg: TrainExpertConfig) -> TrainAugmentation | None:
