@@ -6,13 +6,13 @@ STAMP  := $(VENV)/.installed
 
 .PHONY: venv demo demo-quick test lint clean-demo
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[dev]'
+	$(BIN)/pip install --quiet -e '.[dev]' -c constraints.txt
 	touch $(STAMP)
 
-## venv: create .venv with adafuse and its dependencies (nothing else)
+## venv: create .venv with adafuse and the tested versions of its dependencies (constraints.txt)
 venv: $(STAMP)
 
 ## demo: dataset, every expert and fusion, evaluation and report into demo/ (~9 min, 2 cores)
