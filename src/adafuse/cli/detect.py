@@ -13,11 +13,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="detect people with a shipped or trained model; COCO results, frames, video",
         description="Run a model over the frames of a dataset folder (annotations.json; one "
         "split) or a plain folder (DIR/rgb/NAME.png and DIR/depth/NAME.png, 16-bit "
-        "millimetres, paired by name; a missing file is a missing sensor). Writes "
-        "results.json (COCO results with the gate weights of every detection), frames.json, "
-        "annotated frames and an MP4 (GIF where MP4 cannot be written) into --out. Models: "
-        "a shipped model name (e.g. mode-rgbd-cifarnet), a shipped model folder, or a "
-        "train-expert / train-fusion run folder.",
+        "millimetres, paired by name; a missing file is a missing sensor). A sensor file "
+        "that is missing, unreadable, truncated, of the wrong bit depth or size is that "
+        "sensor missing on that frame (a warning, the reason in frames.json; --strict stops "
+        "instead). Writes results.json (COCO results with the gate weights of every "
+        "detection), frames.json, annotated frames and an MP4 (GIF where MP4 cannot be "
+        "written) into --out; the JSON files hold the frames done even after Ctrl-C, and "
+        "--resume continues such a run. Models: a shipped model name (e.g. "
+        "mode-rgbd-cifarnet), a shipped model folder, or a train-expert / train-fusion run "
+        "folder.",
         formatter_class=HelpFormatter,
     )
     p.add_argument("--model", required=True, metavar="NAME_OR_PATH",
@@ -30,6 +34,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--split", default="test", help="dataset split (dataset inputs only)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing --out that holds an earlier detect output")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the (interrupted) output in --out after its last frame; "
+                   "refused if it was made with other settings or another model")
+    p.add_argument("--strict", action="store_true",
+                   help="stop at the first missing, unreadable, truncated or wrong-sized "
+                   "sensor file instead of running that frame without the sensor")
     p.add_argument("--max-frames", type=positive_int, default=None,
                    help="only the first N frames (default: all)")
     p.add_argument("--score-threshold", type=float, default=0.05,
@@ -52,12 +62,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    import sys
     from pathlib import Path
 
     import torch
 
     from adafuse.deploy.detector import Detector
-    from adafuse.deploy.run import detect_to_folder
+    from adafuse.deploy.run import Terminated, detect_to_folder
     from adafuse.deploy.sources import open_source
 
     if args.threads:
@@ -73,17 +84,34 @@ def run(args: argparse.Namespace) -> int:
         print(f"note: {source.root} has no {', '.join(missing)} images; "
               + ("the model renormalises over the sensors present" if detector.model.method
                  in ("mode", "switching", "average") else "this model cannot run without them"))
-    summary = detect_to_folder(detector, source, out, overwrite=args.overwrite,
-                               max_frames=args.max_frames, draw_threshold=args.draw_threshold,
-                               write_frames=not args.no_frames, write_video=not args.no_video,
-                               video_format=args.video_format, fps=args.fps,
-                               progress=not args.quiet)
+    try:
+        summary = detect_to_folder(detector, source, out, overwrite=args.overwrite,
+                                   resume=args.resume, strict=args.strict,
+                                   max_frames=args.max_frames,
+                                   draw_threshold=args.draw_threshold,
+                                   write_frames=not args.no_frames,
+                                   write_video=not args.no_video,
+                                   video_format=args.video_format, fps=args.fps,
+                                   progress=not args.quiet)
+    except KeyboardInterrupt as exc:
+        # The frames done are saved: say so, and how to go on.
+        what = "terminated" if isinstance(exc, Terminated) else "interrupted"
+        print(f"adafuse detect: {what}; {out}/results.json and frames.json hold the frames "
+              "done; rerun with --resume to continue", file=sys.stderr)
+        return 143 if isinstance(exc, Terminated) else 130
     stages = "  ".join(f"{k} {1000 * v:.1f}" for k, v in summary.mean_timings.items())
-    print(f"{summary.frames} frames, {summary.detections} detections, "
+    resumed = f" ({summary.resumed_from} done before)" if summary.resumed_from else ""
+    print(f"{summary.frames} frames{resumed}, {summary.detections} detections, "
           f"{summary.frames_per_second:.1f} frames/s with reading and drawing; mean ms per "
           f"frame: {stages}")
+    if summary.sensor_problems:
+        print(f"{summary.sensor_problems} frames with a missing sensor file"
+              + (f" ({summary.bad_files} of them with a bad one: unreadable, truncated, wrong "
+                 "bit depth or size)" if summary.bad_files else "")
+              + " ran without that sensor; reasons in frames.json (missing_sensors)")
     if summary.skipped:
-        print(f"{summary.skipped} frames without detections: the model could not run there")
+        print(f"{summary.skipped} frames without detections: the model could not run there "
+              "(reasons in frames.json, no_detections_because)")
     videos = ", ".join(str(v) for v in summary.videos)
     print(f"wrote {out}/results.json, frames.json, run.json"
           + (f", annotated frames in {out}/frames" if not args.no_frames else "")

@@ -14,6 +14,12 @@ Missing sensors: pass None. MoDE, switching and average renormalise over the exp
 sensors are there; late fusion, channel fusion (``rgb+depth``), a single expert without its
 sensor and boxes taken from a missing expert raise `MissingSensorError` saying so.
 
+Bad sensor frames: an array of the wrong shape or dtype (or an empty one, or a depth frame
+of another size than the RGB frame) raises AdafuseError saying what is wrong. With
+``on_bad_sensor="missing"`` it is a missing sensor on that frame instead (a camera that
+delivers a garbled frame now and then): the frame runs with the other sensors, and
+`FrameDetections.bad_sensors` says which one was dropped and why.
+
 Streams: a model with a flow expert computes optical flow from the previous RGB frame passed
 to the same detector; call `Detector.reset` between unrelated clips (the first frame of a
 stream gets zero flow, as a sequence's first frame in the dataset).
@@ -86,6 +92,8 @@ class FrameDetections:
             candidate regions when it has none; NaN when it has neither).
         modalities: the model's modalities; present: whether each one's sensors were there.
         timings: seconds per stage (`STAGES`).
+        bad_sensors: sensor -> why its array was treated as missing
+            (``on_bad_sensor="missing"``); empty when every array given was usable.
     """
 
     boxes: np.ndarray
@@ -95,6 +103,7 @@ class FrameDetections:
     modalities: tuple[str, ...]
     present: tuple[bool, ...]
     timings: dict[str, float] = field(default_factory=dict)
+    bad_sensors: dict[str, str] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return int(self.scores.shape[0])
@@ -190,12 +199,16 @@ class Detector:
         expert_threads: threads running the experts side by side in the fast path, each
             with one torch thread (None: one per expert up to ``torch.get_num_threads()``;
             1: the experts in turn with torch's threads). Same results either way.
+        on_bad_sensor: ``"raise"`` (AdafuseError for a sensor array of the wrong shape or
+            dtype) or ``"missing"`` (that sensor is missing on the frame; the reason is in
+            `FrameDetections.bad_sensors`).
     """
 
     def __init__(self, *, model: ShippedModel, device: str = "cpu",
                  score_threshold: float = 0.05, nms_threshold: float = 0.3,
                  max_detections: int = 100, fast: bool = True, color_order: str = "rgb",
-                 depth_unit: str = "mm", expert_threads: int | None = None) -> None:
+                 depth_unit: str = "mm", expert_threads: int | None = None,
+                 on_bad_sensor: str = "raise") -> None:
         if not 0 <= score_threshold < 1:
             raise AdafuseError(f"score_threshold must be in [0, 1), got {score_threshold}")
         if not 0 < nms_threshold <= 1:
@@ -217,7 +230,7 @@ class Detector:
         self.fused = model.fused_detector().to(self.device).eval() if model.is_fused else None
         self.encoder = FrameEncoder(modalities=model.modalities, scale=model.scale,
                                     flow=model.flow, color_order=color_order,
-                                    depth_unit=depth_unit)
+                                    depth_unit=depth_unit, on_bad_sensor=on_bad_sensor)
         # The pre-filter needs every expert's class layer to read the pooled maps linearly,
         # and a fusion whose score is bounded by the experts' (not late fusion).
         self._prefilters = ([LinearPrefilter.from_head(e.head) for e in self.experts]
@@ -257,9 +270,18 @@ class Detector:
         """Start a new stream (the next frame gets zero optical flow)."""
         self.encoder.reset()
 
+    @property
+    def on_bad_sensor(self) -> str:
+        """``"raise"`` or ``"missing"``: what a malformed sensor array does."""
+        return self.encoder.on_bad_sensor
+
     def __call__(self, rgb: Any = None, depth: Any = None) -> FrameDetections:
         """Detect people in one frame: ``rgb`` (H, W, 3) uint8 and ``depth`` (H, W), numpy
-        arrays or torch tensors, None for a missing sensor. See `FrameDetections`."""
+        arrays or torch tensors, None for a missing sensor. See `FrameDetections`.
+
+        Raises AdafuseError for an array of the wrong shape or dtype (``on_bad_sensor=
+        "missing"``: that sensor is missing instead) and `MissingSensorError` where the model
+        cannot run without the sensors missing."""
         return self.detect({"rgb": rgb, "depth": depth})
 
     def detect(self, sensors: Mapping[str, Any]) -> FrameDetections:
@@ -271,6 +293,15 @@ class Detector:
         result.timings["encode"] = encode
         result.timings["flow"] = frame.flow_seconds
         return result
+
+    def cannot_run_because(self, present: Sequence[bool]) -> str | None:
+        """Why the model cannot run with only the modalities marked ``present`` (one bool
+        per modality), as `MissingSensorError` would say; None where it can."""
+        try:
+            self._check_sensors(present)
+        except MissingSensorError as exc:
+            return str(exc)
+        return None
 
     # -- the computation ---------------------------------------------------------------------
 
@@ -616,7 +647,14 @@ class Detector:
         """Detections of an already encoded frame (`FrameEncoder.encode`)."""
         timings = dict.fromkeys(STAGES, 0.0)
         present = [frame.present[m] for m in self.modalities]
-        self._check_sensors(present)
+        try:
+            self._check_sensors(present)
+        except MissingSensorError as exc:
+            if not frame.bad_sensors:
+                raise
+            # Say why the sensor is missing: it was given, but unusable.
+            raise MissingSensorError(f"{exc}; dropped: " + "; ".join(
+                f"{k}: {v}" for k, v in frame.bad_sensors.items())) from None
         regions = self._regions_for(frame.size)
         run = self._detect_fast if self.fast else self._detect_reference
         boxes, scores, weights, frame_weights = run(frame, regions, present, timings)
@@ -629,7 +667,7 @@ class Detector:
                                weights=weights.cpu().numpy().astype(np.float32),
                                frame_weights=frame_weights.cpu().numpy().astype(np.float32),
                                modalities=self.modalities, present=tuple(present),
-                               timings=timings)
+                               timings=timings, bad_sensors=dict(frame.bad_sensors))
 
 
 def _resolve_device(device: str) -> torch.device:

@@ -14,6 +14,12 @@ Accepted inputs:
 * ``depth``: (H, W) depth, numpy or torch (also (1, H, W)), in millimetres by default
   (``depth_unit="mm"``: the 16-bit PNGs of the dataset) or metres (``"m"``); 0, negative and
   NaN values mean no reading.
+
+A sensor array that is none of these (another shape or dtype, an empty frame, or a depth
+frame of another size than the RGB frame) raises AdafuseError by default
+(``on_bad_sensor="raise"``); with ``on_bad_sensor="missing"`` it is treated as that sensor
+missing on this frame and the reason is kept in `EncodedFrame.bad_sensors` (where RGB and
+depth differ in size, depth is the one dropped: it is registered to the RGB camera).
 """
 
 from __future__ import annotations
@@ -21,7 +27,7 @@ from __future__ import annotations
 import functools
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import cv2
@@ -33,13 +39,16 @@ from adafuse.core.errors import AdafuseError
 from adafuse.data.encoders import DEPTH_FAR_M, DEPTH_NEAR_M, depth_to_jet
 from adafuse.data.flow import FlowSettings, compute_flow, encode_flow, zero_flow_image
 from adafuse.data.modalities import get_modality, pixel_means
+from adafuse.detector import MissingSensorError
 
-__all__ = ["SENSORS", "EncodedFrame", "FrameEncoder", "as_bgr", "as_depth_mm",
-           "jet_depth_bgr", "sensors_for"]
+__all__ = ["BAD_SENSOR_RULES", "SENSORS", "EncodedFrame", "FrameEncoder", "as_bgr",
+           "as_depth_mm", "jet_depth_bgr", "sensors_for"]
 
 # The sensors a deployed detector reads; every modality is made from these.
 SENSORS = ("rgb", "depth")
 _ENCODABLE = ("rgb", "depth", "flow", "rgb+depth")
+# What a malformed sensor array does: raise AdafuseError, or count as that sensor missing.
+BAD_SENSOR_RULES = ("raise", "missing")
 
 
 def sensors_for(modality: str) -> tuple[str, ...]:
@@ -69,6 +78,8 @@ def as_bgr(rgb: Any, color_order: str = "rgb") -> np.ndarray:
     if img.dtype != np.uint8:
         raise AdafuseError(f"rgb: expected uint8 values 0-255, got {img.dtype} (convert with "
                            "(x * 255).round().astype(np.uint8) for 0-1 floats)")
+    if img.shape[0] == 0 or img.shape[1] == 0:
+        raise AdafuseError(f"rgb: empty frame, shape {img.shape}")
     img = np.ascontiguousarray(img)
     # OpenCV's channel swap: a vectorised copy, ~5x faster than numpy's reversed view copy.
     return cv2.cvtColor(img, cv2.COLOR_RGB2BGR) if color_order == "rgb" else img
@@ -83,6 +94,8 @@ def as_depth_mm(depth: Any, depth_unit: str = "mm") -> np.ndarray:
         d = d[..., 0]
     if d.ndim != 2:
         raise AdafuseError(f"depth: expected an (H, W) depth image, got shape {d.shape}")
+    if d.shape[0] == 0 or d.shape[1] == 0:
+        raise AdafuseError(f"depth: empty frame, shape {d.shape}")
     if d.dtype == np.uint16 and depth_unit == "mm":
         return d
     if not (np.issubdtype(d.dtype, np.integer) or np.issubdtype(d.dtype, np.floating)):
@@ -124,6 +137,8 @@ class EncodedFrame:
         present: modality -> whether its sensors delivered the frame.
         input_size: (H, W) of the frame as given; size: (H', W') the experts see.
         flow_seconds: time spent computing optical flow (0 without a flow modality).
+        bad_sensors: sensor -> why its array was treated as missing
+            (``on_bad_sensor="missing"``); empty otherwise.
     """
 
     images: dict[str, Tensor]
@@ -131,6 +146,7 @@ class EncodedFrame:
     input_size: tuple[int, int]
     size: tuple[int, int]
     flow_seconds: float
+    bad_sensors: dict[str, str] = field(default_factory=dict)
 
 
 class FrameEncoder:
@@ -143,11 +159,20 @@ class FrameEncoder:
         flow: optical-flow settings (``auto`` resolves to DIS on the CPU).
         color_order: ``"rgb"`` or ``"bgr"`` for RGB frames.
         depth_unit: ``"mm"`` or ``"m"`` for depth frames.
+        on_bad_sensor: ``"raise"`` (AdafuseError for a malformed sensor array) or
+            ``"missing"`` (that sensor is missing on the frame; see the module docstring).
     """
 
     def __init__(self, *, modalities: Sequence[str], scale: float = 1.0,
                  flow: FlowSettings | None = None, color_order: str = "rgb",
-                 depth_unit: str = "mm") -> None:
+                 depth_unit: str = "mm", on_bad_sensor: str = "raise") -> None:
+        if color_order not in ("rgb", "bgr"):
+            raise AdafuseError(f"color_order must be 'rgb' or 'bgr', got {color_order!r}")
+        if depth_unit not in ("mm", "m"):
+            raise AdafuseError(f"depth_unit must be 'mm' or 'm', got {depth_unit!r}")
+        if on_bad_sensor not in BAD_SENSOR_RULES:
+            raise AdafuseError(f"on_bad_sensor must be 'raise' or 'missing', got "
+                               f"{on_bad_sensor!r}")
         for m in modalities:
             get_modality(m)
             if m not in _ENCODABLE:
@@ -157,6 +182,7 @@ class FrameEncoder:
         self.scale = float(scale)
         self.color_order = color_order
         self.depth_unit = depth_unit
+        self.on_bad_sensor = on_bad_sensor
         self.needs_flow = any(get_modality(m).needs_flow for m in self.modalities)
         self.flow_settings = (flow or FlowSettings()).resolved() if self.needs_flow else None
         self._previous_bgr: np.ndarray | None = None
@@ -198,22 +224,53 @@ class FrameEncoder:
         values = np.take(_jet_lut_float(), depth_mm, axis=0)
         return torch.from_numpy(values).permute(2, 0, 1)[None]
 
+    def _convert(self, sensors: Mapping[str, Any]
+                 ) -> tuple[np.ndarray | None, np.ndarray | None, dict[str, str]]:
+        """(H, W, 3) uint8 BGR or None, (H, W) uint16 mm or None, and {sensor: why it was
+        dropped} under ``on_bad_sensor="missing"`` (under ``"raise"``, AdafuseError)."""
+        bad: dict[str, str] = {}
+        keep = self.on_bad_sensor == "missing"
+        hint = " (on_bad_sensor='missing' treats a malformed frame as a missing sensor)"
+        converted: dict[str, np.ndarray | None] = {}
+        for sensor, convert in (("rgb", lambda x: as_bgr(x, self.color_order)),
+                                ("depth", lambda x: as_depth_mm(x, self.depth_unit))):
+            value = sensors.get(sensor)
+            converted[sensor] = None
+            if value is None:
+                continue
+            try:
+                converted[sensor] = convert(value)
+            except AdafuseError as exc:
+                if not keep:
+                    raise AdafuseError(f"{exc}{hint}") from None
+                bad[sensor] = str(exc)
+        bgr, depth = converted["rgb"], converted["depth"]
+        if bgr is not None and depth is not None and bgr.shape[:2] != depth.shape:
+            why = (f"rgb {bgr.shape[:2]} and depth {depth.shape} frames differ in size; the "
+                   "sensors must be registered to the same pixels")
+            if not keep:
+                raise AdafuseError(why + hint)
+            # Depth is registered to the RGB camera: the RGB frame sets the frame's pixels.
+            bad["depth"], depth = why, None
+        return bgr, depth, bad
+
     def encode(self, sensors: Mapping[str, Any]) -> EncodedFrame:
         """Encode one frame; ``sensors`` maps ``"rgb"`` / ``"depth"`` to arrays or None
-        (missing). Raises AdafuseError for malformed arrays or sensors of different sizes."""
+        (missing). Raises AdafuseError for malformed arrays or sensors of different sizes
+        (``on_bad_sensor="raise"``), or drops them into `EncodedFrame.bad_sensors`
+        (``"missing"``); a frame left without any sensor raises `MissingSensorError`."""
         unknown = sorted(set(sensors) - set(SENSORS))
         if unknown:
             raise AdafuseError(f"unknown sensor(s) {', '.join(unknown)}; sensors are "
                                f"{', '.join(SENSORS)}")
-        bgr = as_bgr(sensors["rgb"], self.color_order) if sensors.get("rgb") is not None \
-            else None
-        depth = (as_depth_mm(sensors["depth"], self.depth_unit)
-                 if sensors.get("depth") is not None else None)
+        bgr, depth, bad = self._convert(sensors)
         if bgr is None and depth is None:
+            if bad:
+                # The stream is broken too: the next frame's flow starts from zero.
+                self._previous_bgr = None
+                raise MissingSensorError("no usable sensor on this frame: " + "; ".join(
+                    f"{k}: {v}" for k, v in bad.items()))
             raise AdafuseError("every sensor is missing: pass an rgb or a depth frame")
-        if bgr is not None and depth is not None and bgr.shape[:2] != depth.shape:
-            raise AdafuseError(f"rgb {bgr.shape[:2]} and depth {depth.shape} frames differ in "
-                               "size; the sensors must be registered to the same pixels")
         size0 = bgr.shape[:2] if bgr is not None else depth.shape
         have = {"rgb": bgr is not None, "depth": depth is not None}
         present = {m: all(have[s] for s in sensors_for(m)) for m in self.modalities}
@@ -247,4 +304,5 @@ class FrameEncoder:
                 else tuple(self._resize(np.zeros((*size0, 3), np.uint8)).shape[:2]))
         return EncodedFrame(images=images, present=present,
                             input_size=(int(size0[0]), int(size0[1])),
-                            size=(int(size[0]), int(size[1])), flow_seconds=flow_seconds)
+                            size=(int(size[0]), int(size[1])), flow_seconds=flow_seconds,
+                            bad_sensors=bad)
