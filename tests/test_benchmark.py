@@ -142,8 +142,8 @@ def test_tiny_benchmark_end_to_end_and_reuse(tiny_data, tmp_path):
 def test_demo_dataset_is_reused_and_never_replaced(tmp_path):
     from adafuse.engine.demo import DemoSize, _dataset
 
-    size = DemoSize(frames=8, width=160, height=120, expert_iters=1, fusion_iters=1,
-                    fusion_lr=0.001, val_images=1, test_images=1)
+    size = DemoSize(frames=8, worlds=(2, 2, 2), width=160, height=120, expert_iters=1,
+                    fusion_iters=1, fusion_lr=0.001, val_images=1, test_images=1)
     logs: list[str] = []
     data = _dataset(tmp_path, size, 0, False, logs.append)
     assert (data / "annotations.json").is_file() and logs[-1].startswith("generating")

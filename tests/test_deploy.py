@@ -237,9 +237,12 @@ def test_a_flow_stream_matches_the_evaluation(tiny_data, tmp_path):
                            flow=model.flow)
     res = detect_all(ds, model.proposals.build(120), fused={"f": det.fused},
                      device=torch.device("cpu"))
-    results = [det(read_frame(data, rec)[0], None) for rec in ds.images]  # one sequence
+    # The first test sequence as one stream (a new stream starts with zero flow).
+    first = [rec for rec in ds.images if rec["sequence"] == ds.images[0]["sequence"]]
+    assert len(first) >= 2
+    results = [det(read_frame(data, rec)[0], None) for rec in first]
     assert results[1].timings["flow"] > 0
-    for got, frame in zip(results, res["f"].frames, strict=True):
+    for got, frame in zip(results, res["f"].frames[:len(first)], strict=True):
         np.testing.assert_allclose(got.scores, frame.result.det_scores, atol=1e-5)
         np.testing.assert_allclose(got.weights, frame.det_weights, atol=1e-5)
 
@@ -300,8 +303,8 @@ import cv2
 from adafuse import Detector
 
 detector = Detector.load("mode-rgbd-cifarnet")  # shipped with the package, no training
-rgb = cv2.imread("demo/inoutdoor-sim/rgb/seq3/000000.png")[..., ::-1]  # (H, W, 3) RGB
-depth = cv2.imread("demo/inoutdoor-sim/depth/seq3/000000.png", cv2.IMREAD_UNCHANGED)  # mm
+rgb = cv2.imread("demo/inoutdoor-sim/rgb/test00/000000.png")[..., ::-1]  # (H, W, 3) RGB
+depth = cv2.imread("demo/inoutdoor-sim/depth/test00/000000.png", cv2.IMREAD_UNCHANGED)  # mm
 result = detector(rgb, depth)  # boxes (x1, y1, x2, y2) px, scores, gate weights
 for box, score, w in zip(result.boxes[:3], result.scores, result.weights):
     print(box.round(1), f"{score:.2f}", dict(zip(result.modalities, w.round(2))))

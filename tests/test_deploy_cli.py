@@ -26,7 +26,7 @@ def test_detect_on_a_dataset_split_writes_coco_results_frames_and_video(tiny_dat
     assert cli_main(["detect", "--model", "mode-rgbd-cifarnet", "--input", str(tiny_data),
                      "--out", str(out), "--quiet", "--threads", "2"]) == 0
     printed = capsys.readouterr().out
-    assert "2 frames" in printed and "frames/s" in printed
+    assert "4 frames" in printed and "frames/s" in printed
     results = json.loads((out / "results.json").read_text())
     ann = json.loads((tiny_data / "annotations.json").read_text())
     test_ids = {im["id"] for im in ann["images"] if im["split"] == "test"}
@@ -46,10 +46,11 @@ def test_detect_on_a_dataset_split_writes_coco_results_frames_and_video(tiny_dat
     for f in frames:
         img = cv2.imread(str(out / f["annotated"]))
         assert img.shape == (120, 320, 3)  # RGB and depth panels side by side
-    video = cv2.VideoCapture(str(out / "video.mp4"))
-    assert video.get(cv2.CAP_PROP_FRAME_COUNT) == 2
+    for seq in ("test00", "test01"):  # one video per sequence, two frames each
+        video = cv2.VideoCapture(str(out / f"video-{seq}.mp4"))
+        assert video.get(cv2.CAP_PROP_FRAME_COUNT) == 2
     run = json.loads((out / "run.json").read_text())
-    assert run["model"] == "mode-rgbd-cifarnet" and run["frames"] == 2
+    assert run["model"] == "mode-rgbd-cifarnet" and run["frames"] == 4
     assert set(run["mean_stage_ms"]) == {"encode", "flow", "backbones", "heads", "gate", "nms"}
     # Never overwrites without --overwrite; never replaces what it did not write.
     assert cli_main(["detect", "--model", "mode-rgbd-cifarnet", "--input", str(tiny_data),
@@ -58,7 +59,7 @@ def test_detect_on_a_dataset_split_writes_coco_results_frames_and_video(tiny_dat
     assert cli_main(["detect", "--model", "mode-rgbd-cifarnet", "--input", str(tiny_data),
                      "--out", str(out), "--quiet", "--overwrite", "--split", "val",
                      "--no-frames", "--no-video"]) == 0
-    assert not (out / "frames").exists() and not (out / "video.mp4").exists()
+    assert not (out / "frames").exists() and not list(out.glob("video*.mp4"))
     other = tmp_path / "mine"
     other.mkdir()
     (other / "notes.txt").write_text("keep me")
@@ -69,11 +70,12 @@ def test_detect_on_a_dataset_split_writes_coco_results_frames_and_video(tiny_dat
 
 
 def _plain_folder(tiny_data: Path, root: Path) -> Path:
-    """rgb/ and depth/ of the tiny test frames; the second frame has no depth file."""
+    """rgb/ and depth/ of the first tiny test sequence's two frames; the second frame has no
+    depth file."""
     (root / "rgb").mkdir(parents=True)
     (root / "depth").mkdir()
     ann = json.loads((tiny_data / "annotations.json").read_text())
-    test = [im for im in ann["images"] if im["split"] == "test"]
+    test = [im for im in ann["images"] if im["sequence"] == ann["splits"]["test"][0]]
     for i, im in enumerate(test):
         shutil.copy(tiny_data / im["modalities"]["rgb"], root / "rgb" / f"{i:06d}.png")
         if i == 0:

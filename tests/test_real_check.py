@@ -47,8 +47,8 @@ def test_detect_kind(sources, tmp_path):
 
 def test_check_a_synthetic_dataset(tiny_data):
     report = check_dataset(tiny_data)
-    assert report.kind == "adafuse" and report.ok and report.frames == 8
-    assert dict(report.sizes) == {"160x120": 8} and set(report.splits) == {"train", "val", "test"}
+    assert report.kind == "adafuse" and report.ok and report.frames == 12
+    assert dict(report.sizes) == {"160x120": 12} and set(report.splits) == {"train", "val", "test"}
 
 
 def test_check_raw_sources(sources):

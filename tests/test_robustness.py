@@ -143,7 +143,7 @@ def test_run_writes_reports_and_resumes(bench, tmp_path):
                "expert:depth"]
     assert list(res.summary) == methods
     md = (out / "robustness.md").read_text()
-    assert "| method | P | mPC | rPC |" in md and "1 of 2 frames per cell" in md
+    assert "| method | P | mPC | rPC |" in md and "1 of 4 frames per cell" in md
     for name in (*methods, "### fog", "### holes_edges", "### dropout_depth"):
         assert name in md
     report = json.loads((out / "robustness.json").read_text())

@@ -13,8 +13,8 @@ from pycocotools.coco import COCO
 
 from adafuse.cli import main
 from adafuse.core.errors import AdafuseError
-from adafuse.data.synth.dataset import SynthConfig, generate_dataset
-from adafuse.data.synth.frames import CONDITIONS
+from adafuse.data.synth.dataset import SynthConfig, generate_dataset, load_annotations
+from adafuse.data.synth.frames import CONDITIONS, GroundTruthPolicy
 
 
 def _digest(root: Path) -> dict[str, str]:
@@ -91,15 +91,49 @@ def test_boxes_inside_image_and_flags_consistent(tiny):
     assert any(not a["ignore"] for a in data["annotations"])
 
 
-def test_splits_are_disjoint_by_sequence_and_test_covers_all_conditions(tiny):
+def test_every_split_has_every_condition_and_both_times_of_day(tiny):
     data = json.loads((tiny / "annotations.json").read_text())
     split_of_seq: dict[str, set[str]] = {}
     for img in data["images"]:
         split_of_seq.setdefault(img["sequence"], set()).add(img["split"])
     assert all(len(s) == 1 for s in split_of_seq.values())
     assert {next(iter(s)) for s in split_of_seq.values()} == {"train", "val", "test"}
-    test_labels = {i["conditions"]["label"] for i in data["images"] if i["split"] == "test"}
-    assert test_labels == set(CONDITIONS)
+    assert data["splits"] == {"train": ["train00", "train01"], "val": ["val00", "val01"],
+                              "test": ["test00", "test01"]}
+    for split in ("train", "val", "test"):
+        images = [i for i in data["images"] if i["split"] == split]
+        assert {i["conditions"]["label"] for i in images} == set(CONDITIONS), split
+        assert {i["conditions"]["time_of_day"] for i in images} == {"midday", "dusk"}, split
+
+
+def test_counting_policy_at_its_thresholds(tiny):
+    policy = GroundTruthPolicy()
+    assert (policy.min_visible_fraction, policy.min_height_frac) == (0.65, 0.10)
+    assert not policy.ignores(0.65, 48, 480)  # both at the threshold: counted
+    assert policy.ignores(0.6499, 48, 480)
+    assert policy.ignores(0.65, 47.9, 480)
+    assert not policy.ignores(1.0, 12, 120)
+    data = json.loads((tiny / "annotations.json").read_text())
+    assert data["ignore_policy"]["min_height_frac"] == 0.10
+    for a in data["annotations"]:
+        assert a["ignore"] == policy.ignores(a["visible_fraction"], a["bbox"][3], 120)
+
+
+def test_val_and_test_worlds_do_not_depend_on_the_number_of_training_worlds():
+    few = SynthConfig.resolve(preset="default", worlds=(2, 4, 4)).specs()
+    many = SynthConfig.resolve(preset="default").specs()
+    assert [s.name for s in many[:16]] == [f"train{k:02d}" for k in range(16)]
+    assert few[:2] == many[:2] and few[2:] == many[16:]
+    with pytest.raises(AdafuseError, match="three counts"):
+        SynthConfig.resolve(preset="tiny", worlds=(2, 0, 1))
+
+
+def test_a_dataset_of_the_old_format_asks_to_be_regenerated(tiny, tmp_path):
+    data = json.loads((tiny / "annotations.json").read_text())
+    data["info"]["version"] = 1
+    (tmp_path / "annotations.json").write_text(json.dumps(data))
+    with pytest.raises(AdafuseError, match="format version 1.*Regenerate"):
+        load_annotations(tmp_path / "annotations.json")
 
 
 def test_frames_option_keeps_the_route(tmp_path):
@@ -116,7 +150,8 @@ def test_frames_option_keeps_the_route(tmp_path):
     "args, message",
     [
         (["--frames", "-3"], "must be a positive integer"),
-        (["--frames", "2"], "at least 4"),
+        (["--frames", "2"], "at least 24"),
+        (["--worlds", "2,2"], "must look like 16,4,4"),
         (["--preset", "huge"], "invalid choice"),
         (["--size", "640by480"], "must look like 640x480"),
         (["--seed", "-1"], "must be >= 0"),
@@ -145,7 +180,7 @@ def test_non_empty_output_needs_overwrite_and_foreign_folders_are_kept(tmp_path,
 
 def test_missing_parent_folders_are_created(tmp_path):
     out = tmp_path / "new" / "deeper" / "ds"
-    generate_dataset(out, SynthConfig.resolve(preset="tiny", frames=4), progress=False,
+    generate_dataset(out, SynthConfig.resolve(preset="tiny", frames=6), progress=False,
                      contact_sheet=False)
     assert (out / "annotations.json").is_file()
 

@@ -145,7 +145,7 @@ def test_camera_in_the_dark_is_darker_noisier_and_blurs_more():
     turning_dark, turning_bright = _capture(1.0, rate=(1.0, 0.0)), _capture(400.0, rate=(1.0, 0.0))
     assert turning_dark.blur_px == pytest.approx(131.25 / 30.0)
     assert turning_bright.blur_px == pytest.approx(131.25 * turning_bright.exposure_s)
-    assert turning_dark.blur_px > 4 * turning_bright.blur_px
+    assert turning_dark.blur_px > 2 * turning_bright.blur_px  # 33 ms against about 15 ms
 
 
 def test_camera_over_exposes_in_sun_and_is_deterministic():

@@ -10,9 +10,10 @@ from .common import HelpFormatter, non_negative_int, positive_int
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from adafuse.engine.demo import DEMO_SIZES
 
-    sizes = "; ".join(f"{k}: {s.frames} frames at {s.width}x{s.height}, experts "
-                      f"{s.expert_iters} steps, fusions {s.fusion_iters}, {s.test_images} "
-                      "test frames evaluated" for k, s in DEMO_SIZES.items())
+    sizes = "; ".join(f"{k}: {s.frames} frames of {sum(s.worlds)} worlds at "
+                      f"{s.width}x{s.height}, experts {s.expert_iters} steps, fusions "
+                      f"{s.fusion_iters}, {s.test_images} test frames evaluated"
+                      for k, s in DEMO_SIZES.items())
     p = sub.add_parser(
         "demo",
         help="build a small InOutDoor-Sim, train every expert and fusion, evaluate, and "

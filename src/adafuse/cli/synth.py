@@ -15,21 +15,26 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     synth = sub.add_parser(
         "synth",
         help="generate InOutDoor-Sim, the synthetic changing-conditions RGB-D people dataset",
-        description="Generate InOutDoor-Sim: four RGB-D sequences from a robot driving from "
-        "bright and dark corridors into a street at midday or dusk, with shaking (motion "
-        "blur), rendered with physically motivated camera and depth sensor models. Writes PNG "
-        "frames, a COCO annotations.json and a contact sheet. The same seed gives "
-        "byte-identical output.",
+        description="Generate InOutDoor-Sim: RGB-D sequences of a robot driving from bright "
+        "and dark corridors into a street at midday or dusk, with shaking (motion blur), each "
+        "sequence in a world of its own, rendered with physically motivated camera and depth "
+        "sensor models. Every split (train, val, test) has every condition and both times of "
+        "day. Writes PNG frames, a COCO annotations.json and a contact sheet. The same seed "
+        "gives byte-identical output.",
         formatter_class=HelpFormatter,
     )
     synth.add_argument("--out", required=True, help="output folder (must be empty or absent)")
-    presets = ", ".join(f"{k} ({sum(p.frames)} frames, {p.width}x{p.height})"
-                        for k, p in PRESETS.items())
+    presets = ", ".join(
+        f"{k} ({sum(p.frames_per_sequence())} frames in {'+'.join(map(str, p.sequences))} "
+        f"train+val+test worlds, {p.width}x{p.height})" for k, p in PRESETS.items())
     synth.add_argument("--preset", default="default", choices=list(PRESETS), metavar="PRESET",
                        help=f"dataset size: {presets}")
     synth.add_argument("--seed", type=non_negative_int, default=0, help="random seed")
     synth.add_argument("--frames", type=positive_int, default=None,
-                       help="total frames, split over the four sequences like the preset")
+                       help="total frames, split over the sequences like the preset")
+    synth.add_argument("--worlds", default=None, metavar="TRAIN,VAL,TEST",
+                       help="sequences (one world each) per split, e.g. 16,4,4 (default: the "
+                       "preset's). The val and test worlds do not depend on the train count.")
     synth.add_argument("--size", default=None, metavar="WxH",
                        help="image size, e.g. 320x240 (default: the preset's)")
     synth.add_argument("--workers", type=positive_int, default=None,
@@ -48,11 +53,14 @@ def run(args: argparse.Namespace) -> int:
         generate_dataset,
         load_annotations,
         parse_size,
+        parse_worlds,
         summarize,
     )
 
     size = parse_size(args.size) if args.size else None
-    cfg = SynthConfig.resolve(preset=args.preset, seed=args.seed, frames=args.frames, size=size)
+    worlds = parse_worlds(args.worlds) if args.worlds else None
+    cfg = SynthConfig.resolve(preset=args.preset, seed=args.seed, frames=args.frames, size=size,
+                              worlds=worlds)
     start = time.perf_counter()
     ann = generate_dataset(args.out, cfg, overwrite=args.overwrite, workers=args.workers,
                            progress=not args.quiet, contact_sheet=not args.no_contact_sheet)

@@ -26,7 +26,8 @@ __all__ = ["DEMO_SIZES", "DemoSize", "run_demo"]
 class DemoSize:
     """Dataset and training sizes of one demo variant."""
 
-    frames: int  # InOutDoor-Sim frames over the four sequences (train, val, test)
+    frames: int  # InOutDoor-Sim frames over all sequences (train, val, test)
+    worlds: tuple[int, int, int]  # sequences (one world each) of train, val, test
     width: int
     height: int
     expert_iters: int
@@ -40,10 +41,11 @@ class DemoSize:
 # evaluation of all 13 methods costs about 4.5 s per 320x240 frame (weak experts score a large
 # share of the 24k windows above 0.05, and all of those reach every fusion).
 DEMO_SIZES = {
-    "standard": DemoSize(frames=400, width=320, height=240, expert_iters=600,
-                         fusion_iters=300, fusion_lr=0.005, val_images=10, test_images=40),
-    "quick": DemoSize(frames=200, width=320, height=240, expert_iters=150, fusion_iters=60,
-                      fusion_lr=0.005, val_images=5, test_images=16),
+    "standard": DemoSize(frames=400, worlds=(8, 2, 2), width=320, height=240,
+                         expert_iters=600, fusion_iters=300, fusion_lr=0.005, val_images=10,
+                         test_images=40),
+    "quick": DemoSize(frames=200, worlds=(4, 2, 2), width=320, height=240, expert_iters=150,
+                      fusion_iters=60, fusion_lr=0.005, val_images=5, test_images=16),
 }
 
 
@@ -54,7 +56,7 @@ def _dataset(out: Path, size: DemoSize, seed: int, progress: bool,
     from adafuse.data.synth.dataset import SynthConfig, generate_dataset
 
     cfg = SynthConfig.resolve(preset="default", seed=seed, frames=size.frames,
-                              size=(size.width, size.height))
+                              size=(size.width, size.height), worlds=size.worlds)
     data = out / "inoutdoor-sim"
     saved = data / "synth_config.json"
     if saved.is_file():

@@ -7,6 +7,7 @@ Layout (see docs/dataset.md):
     DIR/depth/<seq>/<frame>.png     16-bit depth in millimetres, 0 = no reading
     DIR/synth_config.json           the resolved generator settings
     DIR/contact_sheet.png           sample frames per condition
+    DIR/people.png                  counted people's box heights and distances per split
 
 The dataset is built in a hidden sibling folder and moved into place at the end, so an
 interrupted run never leaves a half-written dataset under the requested name.
@@ -29,11 +30,13 @@ from tqdm import tqdm
 from adafuse.core.errors import AdafuseError
 from adafuse.data.synth.frames import CONDITIONS, GroundTruthPolicy, generate_frames
 from adafuse.data.synth.geometry import Intrinsics
-from adafuse.data.synth.sequences import FPS, PRESETS, SEQUENCES
+from adafuse.data.synth.sequences import FPS, PRESETS, SPLITS, SequenceSpec, sequence_specs
 
 GENERATOR_NAME = "adafuse.synth"
 DATASET_NAME = "InOutDoor-Sim"
-FORMAT_VERSION = 1
+# 2: many worlds (one per sequence, names like train03), people where the robot meets them,
+# the reasonable-protocol counting policy, sensors that hit their limits in the dark and sun.
+FORMAT_VERSION = 2
 # Fast zlib, run-length matching and the "sub" filter only: on noisy sensor frames this
 # encodes in about 60% of the time of libpng's adaptive filters for 5% larger files.
 _PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
@@ -46,6 +49,7 @@ class SynthConfig:
 
     preset: str
     seed: int
+    sequences: tuple[int, int, int]  # (train, val, test) sequences, one world each
     frames: tuple[int, ...]  # per sequence
     frame_steps: tuple[int, ...]  # per sequence: keep every n-th frame of the 30 Hz stream
     width: int
@@ -53,31 +57,55 @@ class SynthConfig:
 
     @classmethod
     def resolve(cls, preset: str = "default", seed: int = 0, frames: int | None = None,
-                size: tuple[int, int] | None = None) -> SynthConfig:
+                size: tuple[int, int] | None = None,
+                worlds: tuple[int, int, int] | None = None) -> SynthConfig:
         if preset not in PRESETS:
             raise AdafuseError(
                 f"unknown preset {preset!r}; choose one of: {', '.join(PRESETS)}")
         if seed < 0:
             raise AdafuseError(f"--seed must be >= 0, got {seed}")
         p = PRESETS[preset]
-        per_seq = p.frames
-        steps = (p.frame_step,) * len(p.frames)
+        counts = p.sequences if worlds is None else tuple(int(n) for n in worlds)
+        if len(counts) != 3 or min(counts) < 1:
+            raise AdafuseError(
+                f"--worlds needs three counts >= 1 (train, val, test), got {counts}")
+        base = tuple(f for n, f in zip(counts, p.frames, strict=True) for _ in range(n))
+        per_seq = base
+        steps = (p.frame_step,) * len(base)
         if frames is not None:
-            if frames < len(SEQUENCES):
+            if frames < len(base):
                 raise AdafuseError(
-                    f"--frames must be at least {len(SEQUENCES)} (one per sequence), got {frames}")
+                    f"--frames must be at least {len(base)} (one per sequence), got {frames}")
             # Keep the preset's proportions between sequences.
-            total = sum(p.frames)
-            per_seq = tuple(max(1, round(frames * f / total)) for f in p.frames)
-            per_seq = per_seq[:-1] + (frames - sum(per_seq[:-1]),)
+            total = sum(base)
+            per_seq = tuple(max(1, round(frames * f / total)) for f in base)
+            per_seq = per_seq[:-1] + (max(1, frames - sum(per_seq[:-1])),)
             # Same route and the same conditions, sampled more or less densely.
-            steps = tuple(max(1, (f * p.frame_step) // n) for f, n in zip(p.frames, per_seq,
+            steps = tuple(max(1, (f * p.frame_step) // n) for f, n in zip(base, per_seq,
                                                                           strict=True))
         width, height = size if size is not None else (p.width, p.height)
         if width < 64 or height < 48 or width > 4096 or height > 4096:
             raise AdafuseError(f"--size must be between 64x48 and 4096x4096, got {width}x{height}")
-        return cls(preset, seed, tuple(int(n) for n in per_seq), tuple(int(s) for s in steps),
-                   width, height)
+        return cls(preset, seed, counts, tuple(int(n) for n in per_seq),
+                   tuple(int(s) for s in steps), width, height)
+
+    def specs(self) -> tuple[SequenceSpec, ...]:
+        """The sequences, in the order of ``frames`` and ``frame_steps``."""
+        return sequence_specs(self.sequences, self.seed)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> SynthConfig:
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+
+
+def parse_worlds(text: str) -> tuple[int, int, int]:
+    try:
+        counts = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        counts = ()
+    if len(counts) != 3:
+        raise AdafuseError(f"--worlds must look like 16,4,4 (train, val, test), got {text!r}")
+    return counts
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -111,9 +139,8 @@ def _check_output(out: Path, overwrite: bool) -> None:
 def _write_sequence(job: tuple) -> tuple[str, int]:
     """Worker: render one sequence into ``root``; records go to JSON-lines files."""
     root, cfg_dict, seq_index, counter = job
-    cfg = SynthConfig(**{**cfg_dict, "frames": tuple(cfg_dict["frames"]),
-                         "frame_steps": tuple(cfg_dict["frame_steps"])})
-    spec = SEQUENCES[seq_index]
+    cfg = SynthConfig.from_dict(cfg_dict)
+    spec = cfg.specs()[seq_index]
     k = Intrinsics.kinect_like(cfg.width, cfg.height)
     root = Path(root)
     (root / "rgb" / spec.name).mkdir(parents=True, exist_ok=True)
@@ -121,7 +148,7 @@ def _write_sequence(job: tuple) -> tuple[str, int]:
     records = root / "_records" / f"{spec.name}.jsonl"
     with open(records, "w") as fh:
         frames = generate_frames(spec, cfg.frames[seq_index], cfg.frame_steps[seq_index], k,
-                                 cfg.seed, seq_index)
+                                 cfg.seed)
         for frame in frames:
             stem = f"{frame.index:06d}.png"
             rgb_rel = f"rgb/{spec.name}/{stem}"
@@ -148,14 +175,15 @@ def generate_dataset(out: str | Path, cfg: SynthConfig, overwrite: bool = False,
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.resolve().parent))
     try:
         (staging / "_records").mkdir()
-        workers = workers or min(len(SEQUENCES), os.cpu_count() or 1)
+        n_seq = len(cfg.frames)
+        workers = workers or min(n_seq, os.cpu_count() or 1)
         total = sum(cfg.frames)
         cfg_dict = asdict(cfg)
         # In a log file (not a terminal) a bar that redraws ten times a second is noise.
         bar = tqdm(total=total, desc="synth", unit="frame", disable=not progress,
                    mininterval=0.1 if sys.stderr.isatty() else 5.0)
         # The longest sequences first, so the pool finishes them together.
-        order = sorted(range(len(SEQUENCES)), key=lambda i: -cfg.frames[i])
+        order = sorted(range(n_seq), key=lambda i: -cfg.frames[i])
         if workers <= 1:
             for i in order:
                 _write_sequence((str(staging), cfg_dict, i, None))
@@ -179,8 +207,11 @@ def generate_dataset(out: str | Path, cfg: SynthConfig, overwrite: bool = False,
                         **cfg_dict}, indent=2) + "\n")
         if contact_sheet:
             from adafuse.data.contact_sheet import write_contact_sheet
+            from adafuse.data.synth.statistics import write_people_figure
 
             write_contact_sheet(staging / "annotations.json", staging / "contact_sheet.png")
+            write_people_figure(load_annotations(staging / "annotations.json"),
+                                staging / "people.png")
         if out.exists():
             shutil.rmtree(out)
         staging.rename(out)
@@ -205,15 +236,17 @@ def _write_sequence_shared(job: tuple) -> tuple[str, int]:
 def _write_annotations(root: Path, cfg: SynthConfig) -> None:
     """Stream the per-sequence records into one COCO file, in sequence then frame order."""
     k = Intrinsics.kinect_like(cfg.width, cfg.height)
-    splits: dict[str, list[str]] = {}
-    for spec in SEQUENCES:
-        splits.setdefault(spec.split, []).append(spec.name)
+    specs = cfg.specs()
+    splits: dict[str, list[str]] = {split: [] for split in SPLITS}
+    for spec in specs:
+        splits[spec.split].append(spec.name)
     header = {
         "info": {"description": f"{DATASET_NAME}: synthetic changing-conditions RGB-D people",
                  "version": FORMAT_VERSION, "generator": GENERATOR_NAME, "seed": cfg.seed,
                  "preset": cfg.preset, "capture_fps": FPS,
-                 "frame_steps": dict(zip([s.name for s in SEQUENCES], cfg.frame_steps,
-                                         strict=True))},
+                 "frame_steps": dict(zip([s.name for s in specs], cfg.frame_steps,
+                                         strict=True)),
+                 "times_of_day": {s.name: s.time_of_day for s in specs}},
         "licenses": [],
         "categories": [{"id": 1, "name": "person", "supercategory": "person"}],
         "modalities": {"rgb": {"folder": "rgb", "encoding": "png, 8-bit RGB"},
@@ -226,13 +259,13 @@ def _write_annotations(root: Path, cfg: SynthConfig) -> None:
         "ignore_policy": asdict(GroundTruthPolicy()),
     }
     image_id = ann_id = 0
-    split_of = {spec.name: spec.split for spec in SEQUENCES}
+    split_of = {spec.name: spec.split for spec in specs}
     with open(root / "annotations.json", "w") as out, \
             open(root / "_records" / "annotations.jsonl", "w") as anns:
         body = json.dumps(header)[:-1]
         out.write(body + ', "images": [')
         first = True
-        for spec in SEQUENCES:
+        for spec in specs:
             with open(root / "_records" / f"{spec.name}.jsonl") as fh:
                 for line in fh:
                     rec = json.loads(line)
@@ -275,24 +308,21 @@ def load_annotations(path: str | Path) -> dict:
     for key in ("images", "annotations", "categories"):
         if key not in data:
             raise AdafuseError(f"{path}: missing the COCO key {key!r}")
+    info = data.get("info") or {}
+    if info.get("generator") == GENERATOR_NAME and info.get("version") != FORMAT_VERSION:
+        raise AdafuseError(
+            f"{path}: an InOutDoor-Sim dataset of format version {info.get('version')!r}; this "
+            f"adafuse reads version {FORMAT_VERSION} (many worlds, the reasonable counting "
+            f"policy). Regenerate it: adafuse synth --out {path.parent} --overwrite "
+            f"--preset {info.get('preset', 'default')} --seed {info.get('seed', 0)}")
     return data
 
 
-def condition_counts(data: dict) -> dict[str, dict[str, int]]:
-    """split -> condition label -> number of frames."""
-    out: dict[str, dict[str, int]] = {}
-    for img in data["images"]:
-        d = out.setdefault(img["split"], {c: 0 for c in CONDITIONS})
-        d[img["conditions"]["label"]] += 1
-    return out
-
-
 def summarize(data: dict) -> str:
-    """A few lines describing a dataset: frames and people per split and condition."""
+    """A few lines describing a dataset: frames and counted people per split and condition."""
+    from adafuse.data.synth.statistics import format_statistics
+
     n_people = len(data["annotations"])
     n_ignored = sum(1 for a in data["annotations"] if a.get("ignore"))
-    lines = [f"{len(data['images'])} frames, {n_people} people boxes ({n_ignored} ignored)"]
-    for split, counts in condition_counts(data).items():
-        parts = ", ".join(f"{c} {n}" for c, n in counts.items())
-        lines.append(f"  {split:5s}: {parts}")
-    return "\n".join(lines)
+    return (f"{len(data['images'])} frames, {n_people} people boxes ({n_ignored} ignored)\n"
+            + format_statistics(data))

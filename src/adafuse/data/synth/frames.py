@@ -31,15 +31,21 @@ class GroundTruthPolicy:
 
     A person is annotated when at least ``min_pixels`` of it are visible. It is ignored when
     less than ``min_visible_fraction`` of the whole body is visible (occluded or truncated) or
-    when its visible box is under ``min_height_frac`` of the image height.
+    when its visible box is under ``min_height_frac`` of the image height: the "reasonable"
+    protocol of pedestrian benchmarks (Caltech, KAIST), 48 px at 480 rows, about 18 m away.
     Motion-blur label: blur longer than ``blur_frac`` of the image width.
     """
 
     min_pixels: int = 12
     min_visible_fraction: float = 0.65
-    min_height_frac: float = 0.05
+    min_height_frac: float = 0.10
     dark_lux: float = 30.0
     blur_frac: float = 0.01
+
+    def ignores(self, visible_fraction: float, box_height_px: float, image_height: int) -> bool:
+        """True for a person who neither counts nor is a false positive when detected."""
+        return (visible_fraction < self.min_visible_fraction
+                or box_height_px < self.min_height_frac * image_height)
 
 
 @dataclass
@@ -62,15 +68,22 @@ def sequence_lighting(spec: SequenceSpec, rng: np.random.Generator) -> dict:
         return dict(sky_lux=float(rng.uniform(9000, 14000)),
                     sun_lux=float(rng.uniform(50000, 70000)), sun_direction=sun,
                     outdoor_tint=np.array([1.0, 1.0, 1.0], np.float32))
-    # Late dusk: the auto-exposure can still reach a normal image, but only with the longest
-    # exposure, so the street is noisier and blurs with every shake.
-    return dict(sky_lux=float(rng.uniform(4, 15)), sun_lux=0.0,
+    # Dusk with street lighting: the camera needs its longest exposure and high gain, so the
+    # street is noisy and blurs with every shake, but people stay visible to it.
+    return dict(sky_lux=float(rng.uniform(8, 30)), sun_lux=0.0,
                 sun_direction=np.array([0.0, 0.0, 1.0]),
                 outdoor_tint=np.array([0.8, 0.95, 1.3], np.float32))
 
 
+# Dark corridors: emergency or night lighting, 0.3-3 lx (log-uniform per sequence).
+DARK_LUX_RANGE = (0.3, 3.0)
+# People the robot meets at close range, per second of route (besides the background crowd).
+MEETINGS_PER_SECOND = 0.6
+BACKGROUND_PEOPLE_PER_METRE = 0.04
+
+
 def generate_frames(spec: SequenceSpec, n_frames: int, frame_step: int,
-                    intrinsics: Intrinsics, seed: int, seq_index: int,
+                    intrinsics: Intrinsics, seed: int,
                     policy: GroundTruthPolicy | None = None,
                     camera: RGBCameraModel | None = None,
                     depth_model: DepthSensorModel | None = None) -> Iterator[Frame]:
@@ -78,38 +91,42 @@ def generate_frames(spec: SequenceSpec, n_frames: int, frame_step: int,
     policy = policy or GroundTruthPolicy()
     camera = camera or RGBCameraModel()
     depth_model = depth_model or DepthSensorModel()
-    world_rng = np.random.default_rng(np.random.SeedSequence([seed, seq_index, 0]))
+    world_rng = np.random.default_rng(np.random.SeedSequence([seed, *spec.world, 0]))
     n_steps = n_frames * frame_step
     traj = Trajectory(spec, n_steps, world_rng)
+    route = (np.arange(n_steps) / FPS, np.stack([traj.x, traj.y], axis=1))
     world: World = build_world(world_rng, y_start=float(traj.y.min()),
                                y_end=float(traj.y.max()), door_y=traj.door_y,
-                               people_per_metre=0.22)
+                               people_per_metre=BACKGROUND_PEOPLE_PER_METRE, route=route,
+                               meetings_per_second=MEETINGS_PER_SECOND)
     light_const = sequence_lighting(spec, world_rng)
-    dark_jitter = float(world_rng.uniform(0.5, 1.5))
+    dark_lux = float(np.exp(world_rng.uniform(*np.log(DARK_LUX_RANGE))))
     grid = RayGrid(intrinsics, margin_x=intrinsics.width // 2, margin_y=intrinsics.height // 2)
     exposure = ExposureState()
     blur_threshold = policy.blur_frac * intrinsics.width
     for i in range(n_frames):
-        # Auto-exposure adapts once per kept frame, not per 30 Hz frame: a sparse preset's
-        # camera therefore adapts in fewer, larger steps (rendering the skipped frames only to
-        # meter them would cost as much as keeping them).
+        # The auto-exposure adapts as over the frame_step 30 Hz frames since the last kept
+        # frame (metering each skipped frame would cost as much as rendering it).
         step = i * frame_step
         state = traj.state(step)
         time = step / FPS
-        rng = np.random.default_rng(np.random.SeedSequence([seed, seq_index, 1, i]))
+        rng = np.random.default_rng(np.random.SeedSequence([seed, *spec.world, 1, i]))
         pose = Pose(camera_rotation(state.yaw, state.pitch, state.roll),
                     np.array([state.x, state.y, CAMERA_HEIGHT_M]))
         objects, present = world.objects_at(time, np.array([state.x, state.y]), state.yaw)
         geo = render(objects, pose, grid, outdoor_portal=world.portal(pose, grid))
         seg = state.segment
-        indoor_lux = seg.indoor_lux * (dark_jitter if seg.indoor_lux < 50 else 1.0)
-        light = Lighting(indoor_lux=indoor_lux, door_y=world.door_y,
+        indoor_lux = dark_lux if seg.indoor_lux < 50 else seg.indoor_lux
+        # A closed door lets no daylight in (world.DOOR_OPENS_AT).
+        door_y = world.door_y if world.door_open(np.array([state.x, state.y])) else np.inf
+        light = Lighting(indoor_lux=indoor_lux, door_y=door_y,
                          indoor_tint=np.array([1.15, 1.0, 0.78], np.float32), **light_const)
         casters = [(np.append(p.position(time), p.appearance.height / 2), p.appearance.height)
                    for p in present]
         lit = illuminate(geo, light, world.buildings, casters)
         rates = (float(traj.yaw_rate[step]), float(traj.pitch_rate[step]))
-        shot = capture_rgb(lit.radiance, camera, exposure, rates, intrinsics.fx, rng)
+        shot = capture_rgb(lit.radiance, camera, exposure, rates, intrinsics.fx, rng,
+                           frames_elapsed=frame_step)
         depth_mm = measure_depth(geo, lit.ambient_ir, depth_model, rates, intrinsics.fx, rng)
 
         # Indoor or outdoor by what the camera sees: near the door the view is of the street.
@@ -166,8 +183,7 @@ def annotate_people(geo: GeometryBuffers, present: list, intrinsics: Intrinsics,
         person = by_id[pid]
         # Median true depth of the visible pixels: the distance the depth sensor would see.
         dist = float(np.median(geo.depth[y0:y1, x0:x1][mask]))
-        ignore = (visible_fraction < policy.min_visible_fraction
-                  or height < policy.min_height_frac * intrinsics.height)
+        ignore = policy.ignores(visible_fraction, height, intrinsics.height)
         out.append({
             "track_id": int(pid),
             "bbox_xyxy": [bx0, by0, bx1, by1],

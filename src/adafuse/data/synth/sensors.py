@@ -196,12 +196,12 @@ class RGBCameraModel:
     awb_strength: how much of the illuminant colour grey-world white balance removes.
     """
 
-    sensitivity: float = 8000.0
-    full_well: float = 10000.0
-    read_noise: float = 4.0
-    exposure_min: float = 1e-4
+    sensitivity: float = 2500.0
+    full_well: float = 6000.0
+    read_noise: float = 3.0
+    exposure_min: float = 2e-5
     exposure_max: float = 1.0 / 30.0
-    gain_max: float = 8.0
+    gain_max: float = 16.0
     ae_target: float = 0.18
     ae_speed: float = 0.35
     awb_strength: float = 0.8
@@ -250,17 +250,20 @@ def motion_blur(image: np.ndarray, blur_xy: tuple[float, float]) -> np.ndarray:
 
 def capture_rgb(radiance: np.ndarray, cam: RGBCameraModel, state: ExposureState,
                 angular_velocity: tuple[float, float], focal_px: float,
-                rng: np.random.Generator) -> Capture:
+                rng: np.random.Generator, frames_elapsed: int = 1) -> Capture:
     """Expose, blur, add noise, white-balance and gamma-encode one frame.
 
     angular_velocity: (yaw rate, pitch rate) in rad/s; the image moves by focal * rate * exposure
     pixels during the exposure, which is why dark scenes (long exposure) blur more.
+    frames_elapsed: 30 Hz frames since the previous call; the auto-exposure adapts as over that
+    many frames (towards the current scene), so a sparse dataset adapts as fast in seconds.
     """
     wanted = np.log(cam.ae_target * cam.full_well / (cam.sensitivity * metered_level(radiance)))
     if state.log_exposure_product is None:
         state.log_exposure_product = float(wanted)
     else:
-        state.log_exposure_product += cam.ae_speed * float(wanted - state.log_exposure_product)
+        speed = 1.0 - (1.0 - cam.ae_speed) ** max(1, frames_elapsed)
+        state.log_exposure_product += speed * float(wanted - state.log_exposure_product)
     product = float(np.exp(state.log_exposure_product))
     exposure = float(np.clip(product, cam.exposure_min, cam.exposure_max))
     gain = float(np.clip(product / exposure, 1.0, cam.gain_max))
@@ -329,7 +332,7 @@ class DepthSensorModel:
     max_range: float = 8.0
     signal_threshold: float = 0.008
     softness: float = 0.35
-    sun_interference: float = 8.0
+    sun_interference: float = 30.0
     noise_a: float = 0.0012
     noise_b: float = 0.0019
     focal_ir: float = 580.0

@@ -3,6 +3,8 @@
 A sequence is a list of segments (a fraction of its duration each) saying what the robot does
 (drive, turn, stop, shake), how bright the corridor lamps are and whether it is outside by then.
 The door between the corridor and the street is placed where the robot first goes outside.
+Every sequence is a route through its own world (generated in frames.py from the seed and the
+sequence), so a split of many sequences is a split of many worlds.
 """
 
 from __future__ import annotations
@@ -31,52 +33,88 @@ class SequenceSpec:
     split: str
     time_of_day: str
     segments: tuple[Segment, ...]
+    world: tuple[int, int] = (0, 0)  # (split index, index in split): seeds the world
+
+
+SPLITS = ("train", "val", "test")
 
 
 def _seg(fraction: float, motion: str, where: str) -> Segment:
+    # Dark corridors are 0.3-3 lx (emergency and night lighting); the frame's exact level is
+    # drawn per sequence in frames.py, so 2 lx here only marks the segment as dark.
     lux = {"bright": 400.0, "dark": 2.0, "out": 400.0}[where]
     return Segment(fraction, motion, lux, where == "out")
 
 
-# Four sequences like the real InOutDoor data: two at midday, two at dusk, split by sequence.
-# The test sequence starts in a bright corridor, goes dark, leaves into a dusk street with far
-# people, and ends with strong shaking (motion blur). At midday the dark corridor comes first:
-# near the sunlit door the auto-exposure meters the street, and the corridor goes black.
-SEQUENCES = (
-    SequenceSpec("seq0", "train", "midday", (
-        _seg(0.15, "drive", "dark"), _seg(0.08, "shake", "dark"), _seg(0.25, "drive", "bright"),
-        _seg(0.07, "turn", "bright"), _seg(0.25, "drive", "out"), _seg(0.1, "shake", "out"),
-        _seg(0.1, "stop", "out"))),
-    SequenceSpec("seq1", "train", "dusk", (
-        _seg(0.15, "drive", "bright"), _seg(0.12, "drive", "dark"), _seg(0.08, "shake", "dark"),
-        _seg(0.1, "drive", "dark"), _seg(0.25, "drive", "out"), _seg(0.1, "turn", "out"),
-        _seg(0.2, "shake", "out"))),
-    SequenceSpec("seq2", "val", "midday", (
-        _seg(0.1, "drive", "dark"), _seg(0.16, "shake", "dark"), _seg(0.24, "drive", "bright"),
-        _seg(0.25, "drive", "out"), _seg(0.1, "turn", "out"), _seg(0.15, "shake", "out"))),
-    SequenceSpec("seq3", "test", "dusk", (
-        _seg(0.18, "drive", "bright"), _seg(0.06, "turn", "bright"), _seg(0.14, "drive", "dark"),
-        _seg(0.08, "stop", "dark"), _seg(0.1, "drive", "dark"), _seg(0.24, "drive", "out"),
-        _seg(0.2, "shake", "out"))),
-)
+def _script(time_of_day: str, rng: np.random.Generator) -> tuple[Segment, ...]:
+    """A robot route through one world: corridor (bright and dark stretches), door, street.
+
+    Every route has every condition: bright and dark indoor driving, shaking in the dark (the
+    long exposure there is what turns shaking into motion blur), a door, the street with a
+    look around or a stop, and shaking outdoors (blurred at dusk, sharp under the midday sun).
+    At midday the dark stretch comes first, far from the sunlit door (near it the exposure
+    follows the street and the corridor goes black); at dusk either order.
+    """
+    u = rng.uniform
+    # The last metres of corridor count as outdoor frames (the door fills the view), so the
+    # indoor segments take more of the route than the indoor labels get.
+    dark = [_seg(u(0.14, 0.2), "drive", "dark"), _seg(u(0.07, 0.1), "shake", "dark")]
+    if rng.random() < 0.4:  # the robot waits in the dark (a lift, a closed door)
+        dark.append(_seg(u(0.03, 0.06), "stop", "dark"))
+    bright = [_seg(u(0.2, 0.26), "drive", "bright"),
+              _seg(u(0.04, 0.07), str(rng.choice(["turn", "stop"])), "bright")]
+    # At dusk either order; at midday the dark stretch first (see the docstring).
+    indoor = bright + dark if time_of_day == "dusk" and rng.random() < 0.5 else dark + bright
+    street = [_seg(u(0.12, 0.18), "drive", "out"),
+              _seg(u(0.06, 0.1), str(rng.choice(["turn", "stop"])), "out"),
+              _seg(u(0.07, 0.1), "shake", "out")]
+    if rng.random() < 0.5:  # drive on after the shaking stretch
+        street.append(_seg(u(0.04, 0.06), "drive", "out"))
+    return tuple(indoor + street)
+
+
+def sequence_specs(counts: tuple[int, int, int], seed: int) -> tuple[SequenceSpec, ...]:
+    """The sequences of a dataset: ``counts`` = (train, val, test) routes, each in its own world.
+
+    Within each split the times of day alternate (midday first), so every split with two or
+    more sequences has both. A route's script is drawn from (seed, split, index in split): the
+    val and test routes do not change when the number of training routes does.
+    """
+    specs = []
+    for split, n in zip(SPLITS, counts, strict=True):
+        for k in range(n):
+            rng = np.random.default_rng(np.random.SeedSequence([seed, SPLITS.index(split), k, 7]))
+            tod = TIMES_OF_DAY[k % 2]
+            specs.append(SequenceSpec(f"{split}{k:02d}", split, tod, _script(tod, rng),
+                                      world=(SPLITS.index(split), k)))
+    return tuple(specs)
 
 
 @dataclass(frozen=True)
 class Preset:
-    """frames: per sequence, in the order of SEQUENCES. frame_step: the dataset keeps every
-    frame_step-th frame of the 30 Hz stream (the real data is annotated at 30 Hz; sparser
-    presets cover the same route in fewer frames)."""
+    """sequences: (train, val, test) routes, one world each. frames: kept frames per route of
+    each split. frame_step: the dataset keeps every frame_step-th frame of the 30 Hz stream
+    (the real data is annotated at 30 Hz; sparser presets cover a route in fewer frames)."""
 
-    frames: tuple[int, int, int, int]
+    sequences: tuple[int, int, int]
+    frames: tuple[int, int, int]
     frame_step: int
     width: int
     height: int
 
+    def frames_per_sequence(self) -> tuple[int, ...]:
+        return tuple(f for n, f in zip(self.sequences, self.frames, strict=True)
+                     for _ in range(n))
+
 
 PRESETS = {
-    "tiny": Preset(frames=(6, 6, 6, 12), frame_step=60, width=160, height=120),
-    "default": Preset(frames=(240, 200, 160, 200), frame_step=5, width=640, height=480),
-    "full": Preset(frames=(2600, 2400, 2540, 1066), frame_step=1, width=640, height=480),
+    "tiny": Preset(sequences=(2, 2, 2), frames=(8, 8, 8), frame_step=45, width=160, height=120),
+    # 1408 frames: about 2.5 minutes on two cores. Routes of about 20 s, kept at 3 Hz.
+    "default": Preset(sequences=(16, 4, 4), frames=(64, 48, 48), frame_step=10, width=640,
+                      height=480),
+    # 28,800 frames at 30 Hz (the real InOutDoor has 8,605), routes of 20 s.
+    "full": Preset(sequences=(32, 8, 8), frames=(600, 600, 600), frame_step=1, width=640,
+                   height=480),
 }
 
 

@@ -27,6 +27,11 @@ from adafuse.data.synth.render import ZONE_INDOOR, ZONE_OUTDOOR, SceneObject
 CORRIDOR_HEIGHT = 2.8
 DOOR_HALF_WIDTH = 1.3
 DOOR_HEIGHT = 2.4
+# The exit is an automatic door: it opens when the robot comes within this distance (a door
+# sensor's usual 2-3 m). Closed, it keeps daylight out: through an open door a sunlit street
+# lights a corridor to more than 100 lx at 12 m, so a dark corridor at midday needs a closed
+# door (or 40 m of distance).
+DOOR_OPENS_AT = 2.5
 STREET_HALF_WIDTH = 4.0  # road
 SIDEWALK_OUTER = 11.0  # building line
 
@@ -41,10 +46,17 @@ class World:
     people: list[Person] = field(default_factory=list)
     buildings: list[AxisBox] = field(default_factory=list)  # shadow casters outdoors
 
+    def door_open(self, camera_xy: np.ndarray) -> bool:
+        return bool(np.isfinite(self.door_y) and camera_xy[1] >= self.door_y - DOOR_OPENS_AT)
+
     def objects_at(self, time: float, camera_xy: np.ndarray, heading: float,
                    max_distance: float = 45.0) -> tuple[list[SceneObject], list[Person]]:
         """Static objects plus the posed body parts of people in front of the camera."""
         objs = list(self.static)
+        if np.isfinite(self.door_y) and not self.door_open(camera_xy):
+            objs.append(SceneObject(
+                AxisRect(1, self.door_y, (-DOOR_HALF_WIDTH, 0.0), (DOOR_HALF_WIDTH, DOOR_HEIGHT)),
+                Material(albedo=(0.3, 0.32, 0.33), ir=0.5)))
         forward = np.array([-np.sin(heading), np.cos(heading)])
         present = []
         for p in self.people:
@@ -58,9 +70,11 @@ class World:
 
     def portal(self, pose: Pose, grid: RayGrid):
         """Where outdoor scenery can appear: everywhere (True) once outside; from inside,
-        the door's screen rectangle (None when the door is out of view)."""
+        the door's screen rectangle (None when the door is out of view or closed)."""
         if not np.isfinite(self.door_y) or pose.position[1] >= self.door_y:
             return True
+        if not self.door_open(pose.position[:2]):
+            return None
         door = AxisRect(1, self.door_y, (-DOOR_HALF_WIDTH, 0.0), (DOOR_HALF_WIDTH, DOOR_HEIGHT))
         return screen_bounds(door.corners(), pose, grid, clip_to_image=True)
 
@@ -143,9 +157,59 @@ def _walker(rng: np.random.Generator, pid: int, y_lo: float, y_hi: float, x_half
     return Person(person_id=pid, appearance=app, path=path, zone=zone)
 
 
+def _meeting(rng: np.random.Generator, pid: int, time: float, robot_xy: np.ndarray,
+             zone: int, x_half: float, y_lo: float, y_hi: float) -> list[Person]:
+    """People the robot meets at ``time``: 1.5-7.5 m ahead of it, within its field of view.
+
+    Standing (alone or in a group of two or three), coming towards the robot, walking ahead of
+    it at a walker's pace, or crossing its path. Moving people are put on a path that passes
+    the meeting point at ``time``; before and after, they walk it back and forth.
+    """
+    distance = float(rng.uniform(1.5, 7.5))
+    target = np.array([robot_xy[0] + rng.uniform(-0.45, 0.45) * distance,
+                       robot_xy[1] + distance])
+    target = np.clip(target, [-x_half, y_lo], [x_half, y_hi])
+    kind = rng.random()
+    people = []
+    if kind < 0.3:
+        for k in range(1 if rng.random() < 0.6 else int(rng.integers(2, 4))):
+            spot = target + (rng.uniform(-0.8, 0.8, 2) if k else 0.0)
+            spot = np.clip(spot, [-x_half, y_lo], [x_half, y_hi])
+            a = rng.uniform(0, 2 * np.pi)
+            path = WalkPath(start=spot, end=spot + 0.01 * np.array([np.cos(a), np.sin(a)]),
+                            speed=0.0, phase0=float(a), time0=0.0)
+            people.append(Person(pid + k, PersonAppearance.sample(rng), path, zone))
+        return people
+    if kind < 0.55:  # towards the robot, passing beside it
+        direction = np.array([rng.uniform(-0.15, 0.15), -1.0])
+    elif kind < 0.78:  # ahead of the robot, the same way
+        direction = np.array([rng.uniform(-0.1, 0.1), 1.0])
+    else:  # across the robot's path
+        direction = np.array([1.0 if rng.random() < 0.5 else -1.0, rng.uniform(-0.3, 0.3)])
+    direction /= np.linalg.norm(direction)
+    speed = float(rng.uniform(0.7, 1.5))
+    before, after = rng.uniform(3.0, 8.0, 2) * speed
+    start = np.clip(target - before * direction, [-x_half, y_lo], [x_half, y_hi])
+    end = np.clip(target + after * direction, [-x_half, y_lo], [x_half, y_hi])
+    if np.linalg.norm(end - start) < 0.5:
+        end = start + 0.01 * direction
+        speed = 0.0
+    # The ping-pong position at ``time`` is the meeting point: travelled = |target - start|.
+    time0 = float(np.linalg.norm(target - start)) / speed - time if speed else 0.0
+    path = WalkPath(start=start, end=end, speed=speed, phase0=float(rng.uniform(0, 6.3)),
+                    time0=time0)
+    return [Person(pid, PersonAppearance.sample(rng), path, zone)]
+
+
 def build_world(rng: np.random.Generator, y_start: float, y_end: float, door_y: float,
-                people_per_metre: float) -> World:
-    """A random corridor (and street beyond ``door_y``) covering the robot's route."""
+                people_per_metre: float, route: tuple[np.ndarray, np.ndarray] | None = None,
+                meetings_per_second: float = 0.0) -> World:
+    """A random corridor (and street beyond ``door_y``) covering the robot's route.
+
+    People: a background population along the corridor and street (``people_per_metre``,
+    seen from near and far) and, with ``route`` = (times (T,) s, robot xy (T, 2) m), people the
+    robot meets at close range, ``meetings_per_second`` of route on average.
+    """
     hw = float(rng.uniform(1.8, 3.0))
     world = World(y_start=y_start, y_end=y_end, door_y=door_y, corridor_half_width=hw)
     indoor_end = min(door_y, y_end + 40.0)
@@ -158,18 +222,32 @@ def build_world(rng: np.random.Generator, y_start: float, y_end: float, door_y: 
     ahead = 25.0  # people beyond the route's end are still visible from its last frames
     y_hi = min(door_y - 0.5, y_end + ahead)
     if y_hi > y_start + 1.5:  # a corridor long enough to hold people
-        n = max(1, int(rng.poisson(people_per_metre * (y_hi - y_start))))
+        n = int(rng.poisson(people_per_metre * (y_hi - y_start)))
         for _ in range(n):
             world.people.append(_walker(rng, pid, y_start + 1.0, y_hi, hw - 0.35, ZONE_INDOOR, 0.0))
             pid += 1
     if np.isfinite(door_y) and door_y < y_end + ahead:
         y_hi = y_end + ahead + 15
-        n = max(1, int(rng.poisson(1.2 * people_per_metre * (y_hi - door_y))))
+        n = int(rng.poisson(1.2 * people_per_metre * (y_hi - door_y)))
         for _ in range(n):
             bias = float(rng.choice([-6.5, 0.0, 6.5]))  # sidewalks and road
             world.people.append(
                 _walker(rng, pid, door_y + 1.0, y_hi, SIDEWALK_OUTER - 1.0, ZONE_OUTDOOR, bias))
             pid += 1
+    if route is not None and meetings_per_second > 0:
+        times, xy = route
+        n = int(rng.poisson(meetings_per_second * float(times[-1] - times[0])))
+        for t_index in np.sort(rng.integers(0, len(times), n)):
+            robot = xy[t_index]
+            if robot[1] + 1.5 < door_y - 0.5:  # inside, with room ahead before the door
+                args = (ZONE_INDOOR, hw - 0.35, y_start + 1.0, door_y - 0.5)
+            elif robot[1] >= door_y:
+                args = (ZONE_OUTDOOR, SIDEWALK_OUTER - 1.0, door_y + 1.0, y_end + ahead)
+            else:
+                continue  # at the door
+            met = _meeting(rng, pid, float(times[t_index]), robot, *args)
+            world.people.extend(met)
+            pid += len(met)
     return world
 
 
