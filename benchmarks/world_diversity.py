@@ -2,7 +2,8 @@
 one InOutDoor-Sim dataset (same steps, same val and test worlds) and print test AP for each N.
 
     .venv/bin/adafuse synth --out data/sim --quiet
-    .venv/bin/python benchmarks/world_diversity.py --data data/sim --out runs/diversity
+    .venv/bin/python benchmarks/world_diversity.py --data data/sim --out runs/diversity \
+        [--recipe paper] [--scale 0.5] [--iters 2000]
 
 For each N a view of the dataset is made in OUT/data-wN: symlinks to the dataset's image
 folders and an annotations.json without the training frames of the other worlds (the val and
@@ -49,7 +50,7 @@ def train(view: Path, run: Path, args: argparse.Namespace, threads: int) -> dict
     if not (run / "test_eval.json").is_file():
         adafuse = Path(sys.executable).parent / "adafuse"
         cmd = [str(adafuse), "train-expert", "--data", str(view), "--modality", args.modality,
-               "--arch", args.arch, "--out", str(run), "--iters", str(args.iters),
+               "--recipe", args.recipe, "--out", str(run), "--iters", str(args.iters),
                "--scale", str(args.scale), "--val-every", str(args.iters), "--quiet"]
         if (run / "checkpoint.safetensors").is_file():
             cmd.append("--resume")
@@ -68,7 +69,7 @@ def main() -> None:
     p.add_argument("--worlds", type=int, nargs="+", default=[2, 6, 16],
                    help="numbers of training worlds to compare")
     p.add_argument("--modality", default="rgb")
-    p.add_argument("--arch", default="cifarnet")
+    p.add_argument("--recipe", default="default", help="train-expert --recipe (its arch)")
     p.add_argument("--iters", type=int, default=2000, help="training steps of every run")
     p.add_argument("--scale", type=float, default=1.0, help="image scale of training and test")
     p.add_argument("--jobs", type=int, default=2, help="runs trained at once")
@@ -84,8 +85,8 @@ def main() -> None:
         reports = {n: f.result() for n, f in futures.items()}
 
     conditions = [k for k in reports[args.worlds[0]]["iou_0.6"] if k != "all"]
-    print(f"{args.modality} {args.arch}, {args.iters} steps, scale {args.scale}, test split of "
-          f"{args.data} (AP / recall in percent)")
+    print(f"{args.modality}, recipe {args.recipe}, {args.iters} steps, scale {args.scale}, "
+          f"test split of {args.data} (AP / recall in percent)")
     print("| training worlds | training frames | AP / recall @0.6 | AP / recall @0.4 | "
           + " | ".join(conditions) + " |")
     print("|---:|---:|---|---|" + "---:|" * len(conditions))

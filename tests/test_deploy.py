@@ -42,6 +42,12 @@ def random_model(modalities=("rgb", "depth"), method="mode", seed=0, box_source=
     for m in modalities:
         e = build_expert(arch, in_channels=get_modality(m).channels)
         with torch.no_grad():
+            # Batch-norm statistics of pixel-scale inputs, as training leaves them (the
+            # initial mean 0, variance 1 would pass activations of ~100 through unscaled).
+            for bn in (x for x in e.modules() if isinstance(x, torch.nn.BatchNorm2d)):
+                bn.momentum = 1.0
+            if any(isinstance(x, torch.nn.BatchNorm2d) for x in e.modules()):
+                e.backbone.train()(torch.randn(2, e.in_channels, 120, 160) * 60)
             e.head.cls_score.weight.normal_(0.0, 0.02)
             e.head.cls_score.bias.copy_(torch.tensor([1.5, -1.5]))
             e.head.bbox_pred.weight.normal_(0.0, 0.01)
@@ -158,8 +164,10 @@ def _compare(a, b, atol=1e-5):
 
 
 @pytest.mark.parametrize("method", ["mode", "switching", "average", "late"])
-def test_fast_path_equals_the_evaluation(tiny_data, method):
-    model = random_model(method=method)
+@pytest.mark.parametrize("arch", ["cifarnet", "cifarnet-bn"])
+def test_fast_path_equals_the_evaluation(tiny_data, method, arch):
+    # CifarNet-BN (stride 8) takes the same fast path: RoI max pooling and a linear head.
+    model = random_model(method=method, arch=arch)
     fast = Detector(model=model, color_order="bgr")
     ref = Detector(model=model, color_order="bgr", fast=False)
     ds = MultiModalDataset(root=tiny_data, split="test", modalities=["rgb", "depth"])

@@ -153,10 +153,11 @@ def test_the_export_graph_computes_what_the_detector_does(method):
     np.testing.assert_allclose(got[2], out.weights, atol=1e-6)
 
 
-def test_onnx_export_matches_pytorch_in_onnxruntime(tmp_path, capsys):
+@pytest.mark.parametrize("arch", ["cifarnet", "cifarnet-bn"])
+def test_onnx_export_matches_pytorch_in_onnxruntime(tmp_path, capsys, arch):
     pytest.importorskip("onnx")
     ort = pytest.importorskip("onnxruntime")
-    model = random_model(method="mode", seed=4)
+    model = random_model(method="mode", seed=4, arch=arch)
     shipped = save_model(model, tmp_path / "tiny-mode")
     path = tmp_path / "model.onnx"
     assert cli_main(["export", "--model", str(shipped), "--out", str(path), "--height", "120",

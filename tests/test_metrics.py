@@ -13,6 +13,7 @@ from adafuse.engine.metrics import (
     coco_ap_per_threshold,
     equal_error_rate,
     evaluate_by_condition,
+    evaluate_by_size,
     interpolated_ap,
     match_detections,
 )
@@ -202,6 +203,34 @@ def test_by_condition_reports_every_label_and_far_people():
     # A condition's figures are those of its images evaluated alone.
     assert res["outdoor"] == average_precision([b])
     assert res["all"].num_gt == 3
+
+
+def test_by_size_bins_people_by_height_and_distance():
+    # Image height 100: bins 10-20, 20-40 and >= 40 px. Three people, 15, 30 and 60 px tall,
+    # at 2, 6 and 12 m; detections: the 30 px person exactly, a 15 px false positive
+    # elsewhere, and a 60 px box at IoU 0.5 with the 60 px person (a miss at IoU 0.6).
+    small, mid, tall = [0, 0, 10, 15], [20, 0, 30, 30], [40, 0, 60, 60]
+    fp_small = [80, 0, 90, 15]
+    tall_off = [40, 20, 60, 80]  # overlaps rows 20-60 of 0-60 (and 60-80): IoU 40/80 = 0.5
+    im = _im([mid, fp_small, tall_off], [0.9, 0.8, 0.7], [small, mid, tall],
+             dist=[2.0, 6.0, 12.0])
+    res = evaluate_by_size([im], image_height=100)
+    assert list(res) == ["height_48-96", "height_96-192", "height_192+", "distance_0-4m",
+                         "distance_4-8m", "distance_8m+"]
+    # 10-20 px: the small person missed; of the detections only the 15 px one is in
+    # [10 / 1.25, 20 * 1.25) = [8, 25): one false positive, AP 0.
+    assert res["height_48-96"].num_gt == 1 and res["height_48-96"].ap == 0.0
+    assert res["height_48-96"].false_positives == 1
+    # 20-40 px: the 30 px person found first: AP 1 (the 60 px box is outside [16, 50)).
+    assert res["height_96-192"].ap == 1.0 and res["height_96-192"].false_positives == 0
+    # >= 40 px: only the 60 px box is kept and misses at 0.6: AP 0, recall 0.
+    assert res["height_192+"].ap == 0.0 and res["height_192+"].num_detections == 1
+    # Distance bins keep every detection: 4-8 m holds the 30 px person, found first, then
+    # two false positives: AP 1; the others: 0.
+    assert res["distance_4-8m"].ap == 1.0 and res["distance_4-8m"].false_positives == 2
+    assert res["distance_0-4m"].ap == 0.0 and res["distance_8m+"].ap == 0.0
+    # At IoU 0.5 the 60 px box finds the tall person.
+    assert evaluate_by_size([im], image_height=100, iou_threshold=0.5)["height_192+"].ap == 1
 
 
 def test_results_survive_a_json_round_trip_into_apresult():

@@ -7,6 +7,7 @@ from adafuse.core.errors import AdafuseError
 from adafuse.models import (
     ARCHITECTURES,
     CifarNetBackbone,
+    CifarNetBNBackbone,
     FastRCNNExpert,
     FastRCNNHead,
     UnknownArchitectureError,
@@ -54,6 +55,25 @@ def test_cifarnet_layer_shapes(size):
     for name, chw in zip(CIFARNET_LAYERS, CIFARNET_EXPECTED[size], strict=True):
         assert shapes[name] == (batch, *chw), name
     assert CifarNetBackbone.output_size(h, w) == CIFARNET_EXPECTED[size][-1][1:]
+
+
+@pytest.mark.parametrize("size", [(97, 131), (480, 640), (240, 320)])
+def test_cifarnet_bn_shapes_and_stride_8(size):
+    h, w = size
+    net = CifarNetBNBackbone(in_channels=6).eval()
+    out = net(torch.zeros(1, 6, h, w))
+    assert out.shape[1:] == (64, *CifarNetBNBackbone.output_size(h, w))
+    assert CifarNetBNBackbone.stride == 8
+    if h % 8 == 0 and w % 8 == 0:
+        assert out.shape[2:] == (h // 8, w // 8)
+    # Conv (no bias) + batch norm + ReLU, three times; the CifarNet head reads 64 x 6 x 6.
+    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules()) == 3
+    model = build_expert("cifarnet-bn")
+    assert model.head.spatial_scale == 1 / 8 and model.feature_shape == (64, 6, 6)
+    conv = 3 * 32 * 25 + 32 * 64 * 25 + 64 * 64 * 9
+    bn = 2 * (32 + 64 + 64)
+    head = (64 * 36 * 2 + 2) + (64 * 36 * 8 + 8)
+    assert sum(p.numel() for p in model.parameters()) == conv + bn + head
 
 
 def test_cifarnet_overall_stride_is_16():
@@ -107,7 +127,8 @@ def _proposals(h: int, w: int, n: int, seed: int) -> torch.Tensor:
 
 
 @pytest.mark.parametrize(
-    ("arch", "feature_shape"), [("cifarnet", (64, 6, 6)), ("googlenet-xxs", (128, 6, 6))]
+    ("arch", "feature_shape"),
+    [("cifarnet", (64, 6, 6)), ("cifarnet-bn", (64, 6, 6)), ("googlenet-xxs", (128, 6, 6))]
 )
 @pytest.mark.parametrize("in_channels", [3, 6])
 def test_expert_outputs(arch, feature_shape, in_channels):
@@ -155,7 +176,7 @@ def test_roi_pooling_reads_the_region_at_one_sixteenth():
     assert pooled[0].max() == 7.0 and pooled[1].max() == 0.0
 
 
-@pytest.mark.parametrize("arch", ["cifarnet", "googlenet-xxs"])
+@pytest.mark.parametrize("arch", ["cifarnet", "cifarnet-bn", "googlenet-xxs"])
 def test_distinct_roi_path_gives_the_same_numbers(arch):
     # Many windows, with exact duplicates, half-pixel cases (x * 1/16 = k + 0.5 rounds up, as
     # torchvision's std::round does, not to even) and boxes on two images.
@@ -196,12 +217,12 @@ def test_head_scale_must_match_backbone_stride():
 
 
 def test_unknown_architecture_names_the_choices():
-    with pytest.raises(ValueError, match="'cifarnet', 'googlenet-xxs'") as err:
+    with pytest.raises(ValueError, match="'cifarnet', 'cifarnet-bn', 'googlenet-xxs'") as err:
         build_expert("resnet")
     assert "resnet" in str(err.value)
     assert isinstance(err.value, UnknownArchitectureError)
     assert isinstance(err.value, AdafuseError)
-    assert set(ARCHITECTURES) == {"cifarnet", "googlenet-xxs"}
+    assert set(ARCHITECTURES) == {"cifarnet", "cifarnet-bn", "googlenet-xxs"}
 
 
 def test_detect_limits_and_nms():

@@ -19,7 +19,9 @@ from adafuse.engine.metrics import (
     evaluate_by_condition,
 )
 from adafuse.engine.train_expert import (
+    build_optimizer,
     build_proposals,
+    build_scheduler,
     build_train_config,
     train_expert,
     training_step,
@@ -31,7 +33,8 @@ torch.set_num_threads(2)
 
 
 def _cfg(data, out, **kw):
-    settings = dict(data=str(data), modality="rgb", arch="cifarnet", out=str(out), iters=4,
+    settings = dict(data=str(data), modality="rgb", recipe="paper", arch="cifarnet",
+                    out=str(out), iters=4,
                     val_every=0, checkpoint_every=2, log_every=2, workers=0, test_eval=False,
                     progress=False)
     settings.update(kw)
@@ -89,6 +92,78 @@ def test_resume_equals_uninterrupted(tiny_data, tmp_path):
         assert torch.equal(entry["momentum_buffer"], cb.optimizer["state"][idx]["momentum_buffer"])
 
 
+def test_resume_equals_uninterrupted_with_the_default_recipe(tiny_data, tmp_path):
+    # AdamW moments, batch-norm running statistics and the cosine schedule all resume exactly.
+    kw = dict(recipe="default", arch=None, warmup_iters=2, checkpoint_every=3)
+    whole = train_expert(_cfg(tiny_data, tmp_path / "a", iters=6, **kw))
+    part = _cfg(tiny_data, tmp_path / "c", iters=6, **kw)
+    # Interrupt the run in its fourth step (after the checkpoint at 3), then resume it: the
+    # cosine schedule ends at --iters, so a resumed run cannot simply be given more steps.
+    import adafuse.engine.train_expert as te
+
+    calls = {"n": 0}
+    real_step = te.training_step
+
+    def stop_at_four(*a, **k):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise KeyboardInterrupt
+        return real_step(*a, **k)
+
+    te.training_step = stop_at_four
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            train_expert(part)
+    finally:
+        te.training_step = real_step
+    rest = train_expert(part, resume=True)
+    assert rest.step == 6 and rest.weights_digest == whole.weights_digest
+    wa, _ = load_weights(tmp_path / "a" / "model.safetensors")
+    wc, _ = load_weights(tmp_path / "c" / "model.safetensors")
+    assert any("running_mean" in k for k in wa)
+    for k in wa:
+        assert torch.equal(wa[k], wc[k]), k
+
+
+def test_recipe_paper_is_the_release_configuration(tiny_data):
+    cfg = build_train_config(data=str(tiny_data), modality="rgb", out="x", recipe="paper")
+    want = dict(arch="cifarnet", optimizer="sgd", lr=0.001, momentum=0.9, weight_decay=0.004,
+                lr_schedule="step", lr_step=60000, lr_gamma=0.1, warmup_iters=0,
+                first_conv_lr_mult=1 / 64**2, regions_per_image=64, images_per_batch=2,
+                fg_fraction=0.25)
+    assert {k: getattr(cfg, k) for k in want} == want
+    model = build_expert("cifarnet")
+    opt = build_optimizer(model, cfg)
+    assert isinstance(opt, torch.optim.SGD)
+    assert [g["lr"] for g in opt.param_groups] == [0.001 / 4096, 0.001, 0.002]
+    sched = build_scheduler(opt, cfg)
+    assert sched.lr_lambdas[0](59999) == 1.0 and sched.lr_lambdas[0](60000) == 0.1
+
+
+def test_default_recipe_settings_and_schedule_by_hand(tiny_data):
+    cfg = build_train_config(data=str(tiny_data), modality="depth", out="x", iters=1100)
+    assert (cfg.recipe, cfg.arch, cfg.optimizer, cfg.lr_schedule) == (
+        "default", "cifarnet-bn", "adamw", "cosine")
+    assert (cfg.warmup_iters, cfg.regions_per_image, cfg.weight_decay) == (100, 128, 0.05)
+    # A short run warms up over a tenth of it; a given value is kept.
+    assert build_train_config(data=".", modality="rgb", out="x", iters=300).warmup_iters == 30
+    assert build_train_config(data=".", modality="rgb", out="x", iters=300,
+                              warmup_iters=0).warmup_iters == 0
+    factor = build_scheduler(torch.optim.SGD([torch.zeros(1, requires_grad=True)], lr=1.0),
+                             cfg).lr_lambdas[0]
+    assert factor(0) == pytest.approx(0.01) and factor(50) == pytest.approx(0.505)
+    assert factor(100) == pytest.approx(1.0)  # warm-up done, cosine at its start
+    assert factor(600) == pytest.approx(0.5)  # half way through the cosine
+    assert factor(1100) == pytest.approx(0.0, abs=1e-12)
+    model = build_expert("cifarnet-bn")
+    opt = build_optimizer(model, cfg)
+    assert isinstance(opt, torch.optim.AdamW)
+    no_decay = {id(p) for g in opt.param_groups if g["weight_decay"] == 0 for p in g["params"]}
+    for name, p in model.named_parameters():
+        # Decay on conv and linear weights only, not on biases or batch-norm scales.
+        assert (id(p) in no_decay) == (p.ndim <= 1), name
+
+
 def _ddp_worker(rank, world, init_file, cfg, out_dir):
     torch.set_num_threads(1)
     dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank,
@@ -116,8 +191,13 @@ def test_ddp_two_cpu_processes_end_with_identical_weights(tiny_data, tmp_path):
 
 
 def test_clear_errors(tiny_data, tmp_path):
-    with pytest.raises(AdafuseError, match="unknown --arch 'vgg16'.*cifarnet, googlenet-xxs"):
+    with pytest.raises(AdafuseError,
+                       match="unknown --arch 'vgg16'.*cifarnet, cifarnet-bn, googlenet"):
         _cfg(tiny_data, tmp_path / "r", arch="vgg16")
+    with pytest.raises(AdafuseError, match="unknown --recipe 'fast'.*paper, default"):
+        _cfg(tiny_data, tmp_path / "r", recipe="fast")
+    with pytest.raises(AdafuseError, match="--warmup-iters must be in"):
+        _cfg(tiny_data, tmp_path / "r", warmup_iters=4)
     with pytest.raises(AdafuseError, match="unknown modality 'thermal'"):
         _cfg(tiny_data, tmp_path / "r", modality="thermal")
     root = tmp_path / "rgb_only"

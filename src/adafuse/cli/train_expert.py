@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import json
+from pathlib import Path
 
 from .common import HelpFormatter, add_run_options, positive_float, positive_int
 
@@ -10,15 +12,21 @@ from .common import HelpFormatter, add_run_options, positive_float, positive_int
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from adafuse.data.flow import FLOW_METHODS
     from adafuse.data.modalities import MODALITIES
-    from adafuse.engine.train_expert import ARCH_SOLVER_DEFAULTS
+    from adafuse.engine.train_expert import (
+        ARCH_SOLVER_DEFAULTS,
+        LR_SCHEDULES,
+        OPTIMIZERS,
+        RECIPES,
+    )
 
     p = sub.add_parser(
         "train-expert",
-        help="training stage 1: train one Fast R-CNN expert (CifarNet or GoogLeNet-xxs) on "
-        "one modality",
-        description="Train one expert alone on the train split: SGD with momentum, the "
-        "release's learning rate, weight decay and step schedule, dense sliding-window "
-        "proposals, 2 images and 128 regions per batch. Logs to RUN_DIR/log.csv, validates on "
+        help="training stage 1: train one Fast R-CNN expert (CifarNet, CifarNet-BN or "
+        "GoogLeNet-xxs) on one modality",
+        description="Train one expert alone on the train split with a named recipe "
+        "(--recipe default: CifarNet-BN, AdamW, warm-up and cosine decay; --recipe paper: the "
+        "release's CifarNet, SGD and step schedule), dense sliding-window proposals, 2 images "
+        "per batch. Logs to RUN_DIR/log.csv, validates on "
         "the val split, checkpoints atomically to RUN_DIR/checkpoint.safetensors and finally "
         "prints the test split's AP at IoU 0.6, overall and per condition. Runs unchanged "
         "under torchrun --nproc_per_node=N (DistributedDataParallel).",
@@ -27,16 +35,33 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, help="dataset folder holding annotations.json")
     p.add_argument("--modality", required=True, choices=list(MODALITIES),
                    help="input modality")
-    arch_help = "; ".join(f"{a}: weight decay {d['weight_decay']}, lr x{d['lr_gamma']} every "
-                          f"{int(d['lr_step'])} steps" for a, d in ARCH_SOLVER_DEFAULTS.items())
-    p.add_argument("--arch", required=True, choices=list(ARCH_SOLVER_DEFAULTS),
-                   help=f"expert architecture ({arch_help})")
+    recipe_help = "; ".join(
+        f"{name}: {r['arch']}, {r['optimizer']} lr {r['lr']}, {r['lr_schedule']} schedule"
+        f"{', warm-up ' + str(r['warmup_iters']) if r['warmup_iters'] else ''}, "
+        f"{r['regions_per_image']} regions per image" for name, r in RECIPES.items())
+    p.add_argument("--recipe", default="default", choices=list(RECIPES),
+                   help=f"training recipe; the options below override it ({recipe_help}). "
+                   "paper = the release's solver and network exactly")
+    p.add_argument("--arch", default=None, choices=list(ARCH_SOLVER_DEFAULTS),
+                   help="expert architecture (default: the recipe's)")
     p.add_argument("--out", required=True, metavar="RUN_DIR", help="output folder of the run")
     p.add_argument("--iters", type=positive_int, default=2000, help="training steps")
-    p.add_argument("--lr", type=positive_float, default=0.001, help="base learning rate")
-    p.add_argument("--momentum", type=float, default=0.9, help="SGD momentum")
+    p.add_argument("--optimizer", default=None, choices=list(OPTIMIZERS),
+                   help="default: the recipe's")
+    p.add_argument("--lr", type=positive_float, default=None,
+                   help="base learning rate (default: the recipe's)")
+    p.add_argument("--momentum", type=float, default=None,
+                   help="SGD momentum or AdamW's beta1 (default: the recipe's, 0.9)")
+    p.add_argument("--lr-schedule", default=None, choices=list(LR_SCHEDULES),
+                   help="step (x --lr-gamma every --lr-step) or cosine (to 0 at --iters); "
+                   "default: the recipe's")
+    p.add_argument("--warmup-iters", type=int, default=None,
+                   help="linear learning-rate warm-up steps (default: the recipe's)")
+    p.add_argument("--regions-per-image", type=positive_int, default=None,
+                   help="sampled regions per image and step, 25%% people (default: the "
+                   "recipe's)")
     p.add_argument("--weight-decay", type=float, default=None,
-                   help="weight decay (default: the architecture's)")
+                   help="weight decay (default: the recipe's, else the architecture's)")
     p.add_argument("--lr-step", type=positive_int, default=None,
                    help="steps between learning-rate drops (default: the architecture's)")
     p.add_argument("--lr-gamma", type=positive_float, default=None,
@@ -81,6 +106,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from adafuse.engine.metrics import APResult
     from adafuse.engine.train_expert import (
         AUGMENTATION_OFF,
         build_train_config,
@@ -90,6 +116,8 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = build_train_config(
         data=args.data, modality=args.modality, arch=args.arch, out=args.out, iters=args.iters,
+        recipe=args.recipe, optimizer=args.optimizer, lr_schedule=args.lr_schedule,
+        warmup_iters=args.warmup_iters, regions_per_image=args.regions_per_image,
         lr=args.lr, momentum=args.momentum, weight_decay=args.weight_decay,
         lr_step=args.lr_step, lr_gamma=args.lr_gamma, first_conv_lr_mult=args.first_conv_lr_mult,
         seed=args.seed, device=args.device, scale=args.scale, val_every=args.val_every,
@@ -106,8 +134,15 @@ def run(args: argparse.Namespace) -> int:
     )
     result = train_expert(cfg, resume=args.resume)
     if result.test is not None:
-        print(f"test AP at IoU 0.6 after {result.step} steps ({args.arch}, {args.modality}):")
+        print(f"test AP at IoU 0.6 after {result.step} steps ({cfg.recipe} recipe, {cfg.arch}, "
+              f"{cfg.modality}):")
         print(format_ap_table(result.test))
-    print(f"outputs in {args.out}: config.json, log.csv, checkpoint.safetensors, "
+        report = json.loads((Path(args.out) / "test_eval.json").read_text())
+        print("by person height (px at 480 rows) and distance:")
+        print(format_ap_table({k: APResult(**v) for k, v in report["by_size_iou_0.6"].items()}))
+        train = APResult(**report["train_iou_0.6"])
+        print(f"training frames: AP {100 * train.ap:.1f}, recall {100 * train.recall:.1f} "
+              f"({train.num_images} frames)")
+    print(f"outputs in {args.out}: config.json, log.csv, curves.png, checkpoint.safetensors, "
           f"model.safetensors{', test_eval.json' if result.test is not None else ''}")
     return 0

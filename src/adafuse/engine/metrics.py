@@ -54,7 +54,10 @@ __all__ = [
     "coco_average_precision",
     "coco_objects",
     "equal_error_rate",
+    "DISTANCE_BINS",
+    "HEIGHT_BINS",
     "evaluate_by_condition",
+    "evaluate_by_size",
     "interpolated_ap",
     "iou_matrix",
     "json_ready",
@@ -580,4 +583,64 @@ def evaluate_by_condition(
     out[f"{far_condition}_far"] = average_precision(
         far, iou_threshold, interpolation=interpolation, score_threshold=score_threshold,
         coco=coco)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# By person size and distance
+
+# Box-height bins as fractions of the image height: 48-96, 96-192 and >= 192 px at 480 rows.
+HEIGHT_BINS: dict[str, tuple[float, float]] = {
+    "height_48-96": (0.1, 0.2), "height_96-192": (0.2, 0.4), "height_192+": (0.4, math.inf)}
+# Distance bins in metres: near, the rest of the depth sensor's range, beyond it.
+DISTANCE_BINS: dict[str, tuple[float, float]] = {
+    "distance_0-4m": (0.0, 4.0), "distance_4-8m": (4.0, 8.0), "distance_8m+": (8.0, math.inf)}
+# Caltech's evaluation keeps detections within a range expanded by this factor around a height
+# bin, so that a detection slightly outside the bin can still match a person inside it.
+HEIGHT_BIN_DETECTION_MARGIN = 1.25
+
+
+def _in_height_bin(im: ImageResult, lo: float, hi: float) -> ImageResult:
+    """People outside [lo, hi) px tall become ignored; detections outside
+    [lo / 1.25, hi * 1.25) are dropped (Caltech's rule)."""
+    gt = np.asarray(im.gt_boxes, np.float64).reshape(-1, 4)
+    h = gt[:, 3] - gt[:, 1]
+    ignore = np.asarray(im.gt_ignore, bool) | (h < lo) | (h >= hi)
+    det = np.asarray(im.det_boxes, np.float64).reshape(-1, 4)
+    dh = det[:, 3] - det[:, 1]
+    keep = (dh >= lo / HEIGHT_BIN_DETECTION_MARGIN) & (dh < hi * HEIGHT_BIN_DETECTION_MARGIN)
+    return ImageResult(det[keep], np.asarray(im.det_scores)[keep], im.gt_boxes, ignore,
+                       im.condition, im.gt_distances)
+
+
+def _in_distance_bin(im: ImageResult, lo: float, hi: float) -> ImageResult:
+    """People outside [lo, hi) metres become ignored; every detection stays (a false positive
+    has no distance), so each bin's AP carries all of the frames' false positives."""
+    dist = np.asarray(im.gt_distances if im.gt_distances is not None
+                      else np.full(len(im.gt_ignore), np.nan), np.float64)
+    ignore = np.asarray(im.gt_ignore, bool) | ~((dist >= lo) & (dist < hi))
+    return ImageResult(im.det_boxes, im.det_scores, im.gt_boxes, ignore, im.condition,
+                       im.gt_distances)
+
+
+def evaluate_by_size(
+    images: Sequence[ImageResult],
+    image_height: int,
+    iou_threshold: float = 0.6,
+    *,
+    interpolation: str = "all-point",
+    score_threshold: float = 0.5,
+) -> dict[str, APResult]:
+    """The metrics per person box height (`HEIGHT_BINS`, fractions of ``image_height``) and
+    per distance (`DISTANCE_BINS`, metres; needs ``gt_distances``). In each bin, people outside
+    it are ignored (neither rewarded nor penalised)."""
+    out: dict[str, APResult] = {}
+    for key, (lo, hi) in HEIGHT_BINS.items():
+        binned = [_in_height_bin(im, lo * image_height, hi * image_height) for im in images]
+        out[key] = average_precision(binned, iou_threshold, interpolation=interpolation,
+                                     score_threshold=score_threshold)
+    for key, (lo, hi) in DISTANCE_BINS.items():
+        binned = [_in_distance_bin(im, lo, hi) for im in images]
+        out[key] = average_precision(binned, iou_threshold, interpolation=interpolation,
+                                     score_threshold=score_threshold)
     return out

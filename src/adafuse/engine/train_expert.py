@@ -22,8 +22,9 @@ already initialised process group is used as is.
 
 Outputs in RUN_DIR: ``config.json`` (resolved config), ``log.csv`` (loss, learning rate, speed,
 validation AP), ``checkpoint.safetensors`` (latest, atomic), ``model.safetensors`` (final
-weights), ``test_eval.json`` (test-split AP at IoU 0.6 overall and per condition), ``tb/``
-(TensorBoard, if installed).
+weights), ``test_eval.json`` (test-split AP at IoU 0.6 and 0.4 overall, per condition, per
+person height and distance, and AP on training frames), ``curves.png`` (loss and validation
+AP over steps), ``tb/`` (TensorBoard, if installed).
 """
 
 from __future__ import annotations
@@ -64,7 +65,12 @@ from adafuse.engine.common import (
     step_seed,
     write_json,
 )
-from adafuse.engine.metrics import APResult, ImageResult, evaluate_by_condition
+from adafuse.engine.metrics import (
+    APResult,
+    ImageResult,
+    evaluate_by_condition,
+    evaluate_by_size,
+)
 from adafuse.models import ARCHITECTURES, FastRCNNExpert, build_expert, fast_rcnn_loss
 from adafuse.models.losses import FastRCNNLoss
 from adafuse.ops import RegionSampler, SlidingWindowProposals, geometric_heights
@@ -73,11 +79,15 @@ from adafuse.ops.proposals import DEFAULT_ASPECT_RATIOS, DEFAULT_STRIDE_FRACTION
 __all__ = [
     "ARCH_SOLVER_DEFAULTS",
     "AUGMENTATION_OFF",
+    "RECIPES",
     "TrainExpertConfig",
     "TrainResult",
+    "build_optimizer",
     "build_proposals",
+    "build_scheduler",
     "build_train_config",
     "config_from_run",
+    "plot_training_curves",
     "detect_dataset",
     "evaluate_expert",
     "train_expert",
@@ -94,9 +104,28 @@ __all__ = [
 ARCH_SOLVER_DEFAULTS: dict[str, dict[str, float]] = {
     "cifarnet": {"weight_decay": 0.004, "lr_step": 60000, "lr_gamma": 0.1,
                  "first_conv_lr_mult": 1.0 / 64.0**2},
+    # Batch normalisation after conv1 makes its input scale irrelevant: no conv1 factor.
+    "cifarnet-bn": {"weight_decay": 0.004, "lr_step": 60000, "lr_gamma": 0.1,
+                    "first_conv_lr_mult": 1.0},
     "googlenet-xxs": {"weight_decay": 0.0002, "lr_step": 30000, "lr_gamma": 0.96,
                       "first_conv_lr_mult": 1.0},
 }
+# The named training recipes (settings the user did not give come from the recipe, then from
+# the architecture's defaults above).
+# - paper: the release's solver and network exactly (SGD, step schedule, CifarNet), so that
+#   the paper's setting stays reproducible.
+# - default: chosen by measurement for accuracy per CPU-minute (docs/results.md, "Expert
+#   recipes"): a normalised CifarNet at stride 8, AdamW with a linear warm-up and cosine decay,
+#   128 regions per image.
+RECIPES: dict[str, dict[str, Any]] = {
+    "paper": {"arch": "cifarnet", "optimizer": "sgd", "lr": 0.001, "momentum": 0.9,
+              "lr_schedule": "step", "warmup_iters": 0, "regions_per_image": 64},
+    "default": {"arch": "cifarnet-bn", "optimizer": "adamw", "lr": 0.002, "momentum": 0.9,
+                "weight_decay": 0.05, "lr_schedule": "cosine", "warmup_iters": 100,
+                "regions_per_image": 128, "first_conv_lr_mult": 1.0},
+}
+OPTIMIZERS = ("sgd", "adamw")
+LR_SCHEDULES = ("step", "cosine")
 CHECKPOINT_NAME = "checkpoint.safetensors"
 # Settings that may change between a run and its --resume (they do not change the weights).
 _RESUMABLE_KEYS = {"iters", "val_every", "checkpoint_every", "log_every", "workers", "device",
@@ -112,9 +141,13 @@ class TrainExpertConfig:
     modality: str
     arch: str
     out: str
+    recipe: str = "paper"
     iters: int = 2000
+    optimizer: str = "sgd"
     lr: float = 0.001
-    momentum: float = 0.9
+    momentum: float = 0.9  # SGD momentum, AdamW's beta1
+    lr_schedule: str = "step"  # step: x lr_gamma every lr_step; cosine: to 0 at iters
+    warmup_iters: int = 0  # linear warm-up from lr / 100
     weight_decay: float = 0.004
     lr_step: int = 60000
     lr_gamma: float = 0.1
@@ -162,9 +195,18 @@ class TrainExpertConfig:
 
 
 def build_train_config(**settings: Any) -> TrainExpertConfig:
-    """Validate settings and fill architecture defaults (``weight_decay``, ``lr_step``,
-    ``lr_gamma``, ``first_conv_lr_mult`` left as None take the arch's value). Raises
-    AdafuseError naming the bad argument."""
+    """Validate settings and fill the defaults: a setting left out or None takes the recipe's
+    value (``recipe``, default ``"default"``; see RECIPES), then the architecture's
+    (ARCH_SOLVER_DEFAULTS). Raises AdafuseError naming the bad argument."""
+    recipe = settings.get("recipe") or "default"
+    if recipe not in RECIPES:
+        raise AdafuseError(f"unknown --recipe {recipe!r}; choose one of {', '.join(RECIPES)}")
+    settings["recipe"] = recipe
+    for key, value in RECIPES[recipe].items():
+        if settings.get(key) is None:
+            settings[key] = value
+            if key == "warmup_iters":  # a short run warms up over at most a tenth of it
+                settings[key] = min(value, int(settings.get("iters", 2000)) // 10)
     arch = settings.get("arch")
     if arch not in ARCHITECTURES:
         raise AdafuseError(
@@ -181,6 +223,10 @@ def build_train_config(**settings: Any) -> TrainExpertConfig:
         raise AdafuseError(f"bad training setting: {exc}") from None
     checks = [
         (cfg.iters >= 1, "--iters must be >= 1"),
+        (cfg.optimizer in OPTIMIZERS, f"--optimizer must be one of {', '.join(OPTIMIZERS)}"),
+        (cfg.lr_schedule in LR_SCHEDULES,
+         f"--lr-schedule must be one of {', '.join(LR_SCHEDULES)}"),
+        (0 <= cfg.warmup_iters < cfg.iters, "--warmup-iters must be in [0, --iters)"),
         (cfg.lr > 0, "--lr must be positive"),
         (0 <= cfg.momentum < 1, "--momentum must be in [0, 1)"),
         (cfg.weight_decay >= 0, "--weight-decay must be >= 0"),
@@ -346,6 +392,40 @@ class TrainResult:
     images_per_second: float = 0.0
 
 
+def build_optimizer(model: FastRCNNExpert, cfg: TrainExpertConfig) -> torch.optim.Optimizer:
+    """SGD with the release's parameter groups (`_param_groups`), or AdamW (decoupled weight
+    decay on weights; none on biases and normalisation parameters, as is usual for AdamW)."""
+    if cfg.optimizer == "sgd":
+        return torch.optim.SGD(_param_groups(model, cfg), lr=cfg.lr, momentum=cfg.momentum)
+    first = next(m for m in model.backbone.modules() if isinstance(m, nn.Conv2d))
+    first_ids = {id(p) for p in first.parameters()}
+    named = [(n, p) for n, p in model.named_parameters() if id(p) not in first_ids]
+    groups = [
+        {"params": list(first.parameters()), "lr": cfg.lr * cfg.first_conv_lr_mult,
+         "weight_decay": cfg.weight_decay},
+        {"params": [p for _, p in named if p.ndim > 1], "lr": cfg.lr,
+         "weight_decay": cfg.weight_decay},
+        {"params": [p for _, p in named if p.ndim <= 1], "lr": cfg.lr, "weight_decay": 0.0},
+    ]
+    return torch.optim.AdamW(groups, lr=cfg.lr, betas=(cfg.momentum, 0.999))
+
+
+def build_scheduler(optimizer: torch.optim.Optimizer, cfg: TrainExpertConfig
+                    ) -> torch.optim.lr_scheduler.LRScheduler:
+    """Learning-rate factor per step: linear warm-up over ``warmup_iters`` (from 1/100), then
+    the step schedule (x lr_gamma every lr_step) or a cosine from 1 to 0 at ``iters``."""
+
+    def factor(step: int) -> float:
+        if step < cfg.warmup_iters:
+            return 0.01 + 0.99 * step / cfg.warmup_iters
+        if cfg.lr_schedule == "cosine":
+            t = (step - cfg.warmup_iters) / max(1, cfg.iters - cfg.warmup_iters)
+            return 0.5 * (1.0 + math.cos(math.pi * min(t, 1.0)))
+        return cfg.lr_gamma ** (step // cfg.lr_step)
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+
+
 def _param_groups(model: FastRCNNExpert, cfg: TrainExpertConfig) -> list[dict[str, Any]]:
     """SGD groups: the backbone's first conv (lr x ``first_conv_lr_mult``, see
     ARCH_SOLVER_DEFAULTS), other weights (lr), other biases (2 lr, Fast R-CNN's ``lr_mult: 2``).
@@ -364,6 +444,9 @@ def _param_groups(model: FastRCNNExpert, cfg: TrainExpertConfig) -> list[dict[st
         g["weight_decay"] = cfg.weight_decay
     return groups
 
+
+# Training frames evaluated at the end of a run (evenly spaced) for the train-split AP.
+TRAIN_EVAL_IMAGES = 100
 
 LOG_FIELDS = ("step", "epoch", "lr", "loss", "cls_loss", "box_loss", "fg_fraction",
               "images_per_s", "val_ap")
@@ -413,13 +496,14 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
             print(f"initialised {len(init['loaded'])} of {total} tensors from {init['file']}"
                   + (f"; kept from scratch: {', '.join(init['kept'])}" if init["kept"] else ""))
     model = model.to(device)
-    optimizer = torch.optim.SGD(_param_groups(model, cfg), lr=cfg.lr, momentum=cfg.momentum)
-    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.lr_step,
-                                                gamma=cfg.lr_gamma)
+    optimizer = build_optimizer(model, cfg)
+    scheduler = build_scheduler(optimizer, cfg)
     start = 0
     if resume:
         ckpt = load_checkpoint(ckpt_path)
-        check_resume(ckpt.config, cfg.to_dict(), resumable=_RESUMABLE_KEYS,
+        # A cosine schedule ends at --iters: changing it would change the weights.
+        resumable = _RESUMABLE_KEYS - ({"iters"} if cfg.lr_schedule == "cosine" else set())
+        check_resume(ckpt.config, cfg.to_dict(), resumable=resumable,
                      path_keys={"data", "out", "init_weights"}, path=ckpt_path)
         try:
             model.load_state_dict(ckpt.model)
@@ -532,20 +616,64 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
         if test_ds is not None:
             dets = detect_dataset(model, test_ds, proposals, device, cfg.max_eval_images)
             report: dict[str, Any] = {"step": step}
+            height = test_ds[0].size[0]
             # IoU 0.6 is the paper's criterion; 0.4 is reported for comparison with older work.
             for iou in (0.6, 0.4):
                 res = dict(evaluate_by_condition(dets, iou,
                                                  conditions=dataset_conditions(test_ds)))
                 report[f"iou_{iou}"] = {k: v.as_dict() for k, v in res.items()}
+                report[f"by_size_iou_{iou}"] = {
+                    k: v.as_dict() for k, v in evaluate_by_size(dets, height, iou).items()}
                 if iou == 0.6:
                     result.test = res
+            # The training frames themselves (evenly spaced, not augmented): the gap to the
+            # test split tells under-fitting from a failure to transfer.
+            train_plain = DetectionDataset(root=cfg.data, split="train", modality=cfg.modality,
+                                           scale=cfg.scale, flow=flow, annotations=data)
+            train_dets = detect_dataset(model, train_plain, proposals, device,
+                                        cfg.max_eval_images or TRAIN_EVAL_IMAGES)
+            report["train_iou_0.6"] = evaluate_by_condition(
+                train_dets, 0.6, conditions=[])["all"].as_dict()
             write_json(run_dir / "test_eval.json", report)
+        plot_training_curves(run_dir / "log.csv", run_dir / "curves.png",
+                             title=f"{cfg.recipe} recipe, {cfg.arch}, {cfg.modality}")
         write_json(run_dir / "summary.json", {
             "step": step, "weights_sha256": result.weights_digest, "world_size": world,
             "images_per_second": result.images_per_second,
             "val_history": result.val_history,
         })
     return result
+
+
+def plot_training_curves(log_csv: Path, out: Path, title: str) -> Path | None:
+    """RUN_DIR/curves.png: the training loss and the validation AP over steps, from log.csv."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not log_csv.is_file():
+        return None
+    with open(log_csv) as fh:
+        rows = list(csv.DictReader(fh))
+    loss = [(int(r["step"]), float(r["loss"])) for r in rows if r.get("loss")]
+    val = [(int(r["step"]), 100 * float(r["val_ap"])) for r in rows if r.get("val_ap")]
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    if loss:
+        ax.plot(*zip(*loss, strict=True), color="tab:blue", lw=1)
+    ax.set(xlabel="step", ylabel="training loss", title=title)
+    ax.yaxis.label.set_color("tab:blue")
+    right = ax.twinx()
+    if val:
+        right.plot(*zip(*val, strict=True), "o-", color="tab:red")
+    right.set_ylabel("validation AP @0.6 (%)", color="tab:red")
+    right.set_ylim(bottom=0)
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
 
 
 def config_from_run(run_dir: str | Path, **overrides: Any) -> TrainExpertConfig:

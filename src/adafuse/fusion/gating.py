@@ -95,7 +95,9 @@ class GoogLeNetGate(nn.Module):
 
 
 # The gate that goes with each expert architecture.
-GATES: dict[str, type[nn.Module]] = {"cifarnet": CifarNetGate, "googlenet-xxs": GoogLeNetGate}
+# CifarNet-BN experts give the same (64, 6, 6) maps per region as CifarNet: the same gate.
+GATES: dict[str, type[nn.Module]] = {"cifarnet": CifarNetGate, "cifarnet-bn": CifarNetGate,
+                                     "googlenet-xxs": GoogLeNetGate}
 
 
 def build_gate(arch: str, num_experts: int, feature_channels: int, pool_size: int = 6

@@ -3,7 +3,7 @@
 Never imports from ``adafuse.data``: models see tensors only.
 """
 
-from .cifarnet import CIFARNET_STRIDE, CifarNetBackbone, WithinChannelLRN
+from .cifarnet import CIFARNET_STRIDE, CifarNetBackbone, CifarNetBNBackbone, WithinChannelLRN
 from .expert import (
     ARCHITECTURES,
     ExpertOutput,
@@ -21,6 +21,7 @@ __all__ = [
     "ARCHITECTURES",
     "CIFARNET_STRIDE",
     "GOOGLENET_XXS_STRIDE",
+    "CifarNetBNBackbone",
     "CifarNetBackbone",
     "ExpertOutput",
     "FastRCNNExpert",

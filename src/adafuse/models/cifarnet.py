@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-__all__ = ["CIFARNET_STRIDE", "CifarNetBackbone", "WithinChannelLRN"]
+__all__ = ["CIFARNET_STRIDE", "CifarNetBNBackbone", "CifarNetBackbone", "WithinChannelLRN"]
 
 CIFARNET_STRIDE = 16
 LrnRegion = Literal["within_channel", "across_channels"]
@@ -149,5 +149,62 @@ class CifarNetBackbone(nn.Module):
 
         def f(n: int) -> int:
             return conv(pool(conv(pool(conv(n, 5, 2, 2)), 5, 2, 2)), 5, 1, 2)
+
+        return f(height), f(width)
+
+
+class CifarNetBNBackbone(nn.Module):
+    """A CifarNet-sized backbone for training from scratch on a CPU budget: batch
+    normalisation after every convolution and an overall stride of 8 (one pooling less).
+
+    (B, in_channels, H, W) -> (B, 64, ~H/8, ~W/8)::
+
+        conv 5x5/32 stride 2 pad 2 -> BN -> ReLU -> max pool 3/2
+        conv 5x5/64 stride 2 pad 2 -> BN -> ReLU
+        conv 3x3/64 stride 1 pad 1 -> BN -> ReLU
+
+    Why these changes (measured in docs/results.md, "Expert recipes"): normalised layers train
+    at a large learning rate without the paper's per-layer learning-rate factors, and a stride-8
+    map puts two feature cells across a 48 px person where stride 16 has one.
+    Args as `CifarNetBackbone` (``relu_dropout``: dropout after every ReLU, stage 2 sets it).
+    Batch normalisation also makes the input scale irrelevant, so there is no ``input_std``.
+
+    Attributes:
+        out_channels: 64.
+        stride: 8.
+    """
+
+    out_channels = 64
+    stride = 8
+
+    def __init__(self, in_channels: int = 3, relu_dropout: float = 0.0) -> None:
+        super().__init__()
+        if in_channels < 1:
+            raise ValueError(f"in_channels must be positive, got {in_channels}")
+        self.in_channels = in_channels
+
+        def block(c_in: int, c_out: int, k: int, s: int) -> list[nn.Module]:
+            return [nn.Conv2d(c_in, c_out, k, stride=s, padding=k // 2, bias=False),
+                    nn.BatchNorm2d(c_out), nn.ReLU(inplace=True), nn.Dropout(relu_dropout)]
+
+        self.layers = nn.Sequential(
+            *block(in_channels, 32, 5, 2), nn.MaxPool2d(3, stride=2, ceil_mode=True),
+            *block(32, 64, 5, 2), *block(64, 64, 3, 1))
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_in", nonlinearity="relu")
+
+    def forward(self, x: Tensor) -> Tensor:
+        """(B, in_channels, H, W) float -> (B, 64, H', W') with H' ~= H/8."""
+        return self.layers(x)
+
+    @staticmethod
+    def output_size(height: int, width: int) -> tuple[int, int]:
+        """Feature-map size for an input of (height, width), by the layers' size formulas."""
+
+        def f(n: int) -> int:
+            n = (n + 4 - 5) // 2 + 1  # conv1
+            n = -(-(n - 3) // 2) + 1  # max pool, ceil mode
+            return (n + 4 - 5) // 2 + 1  # conv2 (conv3 keeps the size)
 
         return f(height), f(width)

@@ -16,7 +16,7 @@ from torch import Tensor, nn
 
 from ..core.errors import AdafuseError
 from ..ops.boxes import BoxCoder, Detections, postprocess_detections
-from .cifarnet import CifarNetBackbone
+from .cifarnet import CifarNetBackbone, CifarNetBNBackbone
 from .fast_rcnn import FastRCNNHead
 from .googlenet_xxs import GoogLeNetXXSBackbone
 
@@ -25,6 +25,7 @@ __all__ = [
     "ExpertOutput",
     "FastRCNNExpert",
     "UnknownArchitectureError",
+    "build_cifarnet_bn_expert",
     "build_cifarnet_expert",
     "build_expert",
     "build_googlenet_xxs_expert",
@@ -241,6 +242,29 @@ def build_cifarnet_expert(
     return FastRCNNExpert(backbone, head)
 
 
+def build_cifarnet_bn_expert(
+    in_channels: int = 3,
+    fc_dropout: float = 0.5,
+    relu_dropout: float = 0.0,
+    num_classes: int = 2,
+) -> FastRCNNExpert:
+    """CifarNet-BN expert (`CifarNetBNBackbone`, stride 8): RoI max pool 6x6 of its 64-channel
+    map at 1/8 -> class (2) and box (8) FC, the CifarNet head, so the gate reads the same
+    (64, 6, 6) maps per region."""
+    backbone = CifarNetBNBackbone(in_channels=in_channels, relu_dropout=relu_dropout)
+    head = FastRCNNHead(
+        backbone.out_channels,
+        spatial_scale=1.0 / backbone.stride,
+        pool_size=6,
+        conv_channels=None,
+        fc_dims=(),
+        fc_dropout=fc_dropout,
+        relu_dropout=relu_dropout,
+        num_classes=num_classes,
+    )
+    return FastRCNNExpert(backbone, head)
+
+
 def build_googlenet_xxs_expert(
     in_channels: int = 3,
     fc_dropout: float = 0.7,
@@ -265,6 +289,7 @@ def build_googlenet_xxs_expert(
 
 ARCHITECTURES: dict[str, Callable[..., FastRCNNExpert]] = {
     "cifarnet": build_cifarnet_expert,
+    "cifarnet-bn": build_cifarnet_bn_expert,
     "googlenet-xxs": build_googlenet_xxs_expert,
 }
 

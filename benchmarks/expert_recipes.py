@@ -1,0 +1,97 @@
+"""Stage-1 recipe ablation: the default recipe, the paper's, and the default with one change
+undone at a time, trained with the same steps on the same data; test AP for each.
+
+    .venv/bin/adafuse synth --out data/sim --quiet
+    .venv/bin/python benchmarks/expert_recipes.py --data data/sim --out runs/recipes \\
+        --modality rgb --scale 0.5 --iters 2000
+
+Every variant is one `adafuse train-expert` run (``--jobs`` at a time, the cores shared out);
+finished runs are reused. Prints a table (AP / recall at IoU 0.6 and 0.4, mean IoU of the true
+positives, AP per condition at 0.6, training images per second) and writes OUT/results.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+# name -> train-expert options (on top of --data, --modality, --iters, --scale).
+VARIANTS: dict[str, list[str]] = {
+    "default": ["--recipe", "default"],
+    "paper": ["--recipe", "paper"],
+    # The default with one part of it replaced by the paper's:
+    "no-normalisation": ["--recipe", "default", "--arch", "cifarnet",
+                         "--first-conv-lr-mult", str(1 / 64)],  # Adam: undo conv1's 1/64 init
+    "sgd": ["--recipe", "default", "--optimizer", "sgd", "--lr", "0.01",
+            "--weight-decay", "0.0001"],
+    "constant-lr": ["--recipe", "default", "--lr-schedule", "step", "--warmup-iters", "0"],
+    "64-regions": ["--recipe", "default", "--regions-per-image", "64"],
+    "no-hard-negatives": ["--recipe", "default", "--hard-negative-fraction", "0"],
+    "no-augmentation": ["--recipe", "default", "--no-augment"],
+}
+
+
+def train(name: str, args: argparse.Namespace, threads: int) -> dict:
+    run = args.out / f"{args.modality}-{name}"
+    if not (run / "test_eval.json").is_file():
+        adafuse = Path(sys.executable).parent / "adafuse"
+        cmd = [str(adafuse), "train-expert", "--data", str(args.data), "--modality",
+               args.modality, "--out", str(run), "--iters", str(args.iters), "--scale",
+               str(args.scale), "--val-every", str(args.iters), "--quiet", *VARIANTS[name]]
+        if (run / "checkpoint.safetensors").is_file():
+            cmd.append("--resume")
+        args.out.mkdir(parents=True, exist_ok=True)
+        with open(args.out / f"{run.name}.log", "w") as log:
+            subprocess.run(cmd, check=True, stdout=log, stderr=subprocess.STDOUT,
+                           env={**os.environ, "OMP_NUM_THREADS": str(threads)})
+    report = json.loads((run / "test_eval.json").read_text())
+    report["images_per_second"] = json.loads((run / "summary.json").read_text())[
+        "images_per_second"]
+    return report
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", required=True, type=Path, help="dataset folder")
+    p.add_argument("--out", required=True, type=Path, help="output folder (reused)")
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    p.add_argument("--modality", default="rgb")
+    p.add_argument("--iters", type=int, default=2000, help="training steps of every run")
+    p.add_argument("--scale", type=float, default=1.0, help="image scale of training and test")
+    p.add_argument("--jobs", type=int, default=2, help="runs trained at once")
+    args = p.parse_args()
+
+    start = time.perf_counter()
+    threads = max(1, (os.cpu_count() or 1) // args.jobs)
+    with ThreadPoolExecutor(args.jobs) as pool:
+        futures = {n: pool.submit(train, n, args, threads) for n in args.variants}
+        reports = {n: f.result() for n, f in futures.items()}
+
+    conditions = [k for k in reports[args.variants[0]]["iou_0.6"] if k != "all"]
+    print(f"{args.modality}, {args.iters} steps, scale {args.scale}, test split of {args.data} "
+          "(percent; per-condition columns: AP at IoU 0.6)")
+    print("| variant | AP / recall @0.6 | AP / recall @0.4 | mean IoU of TPs @0.4 | "
+          + " | ".join(conditions) + " | train img/s |")
+    print("|---|---|---|---:|" + "---:|" * len(conditions) + "---:|")
+    for n in args.variants:
+        r6, r4 = reports[n]["iou_0.6"], reports[n]["iou_0.4"]
+        cells = " | ".join(f"{100 * r6[c]['ap']:.1f}" for c in conditions)
+        miou = r4["all"].get("mean_iou_tp")
+        print(f"| {n} | {100 * r6['all']['ap']:.1f} / {100 * r6['all']['recall']:.1f} | "
+              f"{100 * r4['all']['ap']:.1f} / {100 * r4['all']['recall']:.1f} | "
+              f"{'n/a' if miou is None else f'{miou:.2f}'} | {cells} | "
+              f"{reports[n]['images_per_second']:.1f} |")
+    (args.out / "results.json").write_text(json.dumps(
+        {"args": {k: str(v) for k, v in vars(args).items()}, "test": reports}, indent=2) + "\n")
+    print(f"({time.perf_counter() - start:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
