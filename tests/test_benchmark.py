@@ -39,8 +39,10 @@ def test_plan_of_one_seed_and_arch(tmp_path):
                      "average-rgbdof"]
     by_name = {j.name.split("/")[-1]: j for j in jobs}
     assert by_name["channel-rgbdof"].settings["modality"] == "rgb+depth+flow"
-    assert by_name["mode-rgbdof"].needs == ("seed0/cifarnet/rgb", "seed0/cifarnet/depth",
-                                            "seed0/cifarnet/flow")
+    # The default recipe's architecture; every expert job names its recipe.
+    assert by_name["mode-rgbdof"].needs == ("seed0/cifarnet-bn/rgb", "seed0/cifarnet-bn/depth",
+                                            "seed0/cifarnet-bn/flow")
+    assert {j.settings["recipe"] for j in jobs if j.kind == "expert"} == {"default"}
     assert by_name["average-rgbd"].iters == 0 and by_name["late-rgbd"].iters == 3
     assert by_name["rgb"].iters == 7
     assert len(groups) == 1 and len(groups[0]["runs"]) == 11
@@ -124,18 +126,18 @@ def test_tiny_benchmark_end_to_end_and_reuse(tiny_data, tmp_path):
     logs: list[str] = []
     first = run_benchmark(cfg, log=logs.append)
     assert len(first.trained) == 5 and not first.reused
-    report = first.reports["seed0/cifarnet"]
+    report = first.reports["seed0/cifarnet-bn"]
     assert {"expert:rgb", "expert:depth", "mode-rgbd", "mode-rgbd/switching", "late-rgbd",
             "average-rgbd"} <= set(report["methods"])
     bench = json.loads((tmp_path / "bench" / "benchmark.json").read_text())
-    assert bench["groups"][0]["runs"][0] == "runs/seed0/cifarnet/rgb"
-    assert (tmp_path / "bench" / "runs/seed0/cifarnet/rgb/train.log").is_file()
+    assert bench["groups"][0]["runs"][0] == "runs/seed0/cifarnet-bn/rgb"
+    assert (tmp_path / "bench" / "runs/seed0/cifarnet-bn/rgb/train.log").is_file()
     logs.clear()
     again = run_benchmark(cfg, log=logs.append)
     assert again.trained == [] and len(again.reused) == 5
     assert any("reusing the evaluation" in line for line in logs)
     # The same numbers, read back from the saved evaluation (NaN != NaN, so compare text).
-    assert json.dumps(again.reports["seed0/cifarnet"]["methods"], sort_keys=True) == \
+    assert json.dumps(again.reports["seed0/cifarnet-bn"]["methods"], sort_keys=True) == \
         json.dumps(report["methods"], sort_keys=True)
 
 

@@ -192,3 +192,30 @@ def test_pruned_one_pass_detections_equal_the_detectors_own(experts, tmp_path):
                          score_threshold=0.45)[0]
         assert np.allclose(frame.result.det_scores, ref.scores.numpy(), atol=1e-6)
         assert np.allclose(frame.result.det_boxes, ref.boxes.numpy(), atol=1e-4)
+
+
+def test_frozen_experts_keep_their_batch_norm_statistics_in_train_mode():
+    from adafuse.detector.fused import FusedDetector, build_fusion_head
+    from adafuse.models import build_expert
+
+    torch.manual_seed(0)
+    experts = [build_expert("cifarnet-bn") for _ in range(2)]
+    det = FusedDetector(experts=experts, modalities=("rgb", "depth"), method="mode",
+                        fusion_head=build_fusion_head("mode", "cifarnet-bn", 2, 64, 6))
+    det.freeze_experts()
+    for e in experts:
+        e.set_dropout(relu_p=0.1)
+    before = {k: v.clone() for k, v in det.state_dict().items()}
+    det.train()
+    assert det.training and det.fusion_head.training
+    bns = [m for m in det.experts.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    assert len(bns) == 6 and not any(m.training for m in bns)
+    drops = [m for m in det.experts.modules() if isinstance(m, torch.nn.Dropout)]
+    assert all(m.training for m in drops)  # stage 2's dropout on the experts stays on
+    images = [torch.randn(2, 3, 64, 80) * 50 for _ in range(2)]
+    boxes = [torch.tensor([[4.0, 4.0, 40.0, 60.0]])] * 2
+    det.expert_outputs(images, boxes)
+    after = det.state_dict()
+    for k in before:
+        if k.startswith("experts."):
+            assert torch.equal(before[k], after[k]), k

@@ -35,8 +35,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="benchmark folder (runs/, eval/, the report)")
     p.add_argument("--seeds", type=positive_int, default=1,
                    help="training seeds per method (the table shows mean ± std)")
-    p.add_argument("--archs", type=comma_list, default=("cifarnet",),
-                   help="expert architectures, comma separated (cifarnet, googlenet-xxs)")
+    p.add_argument("--recipe", default="default", choices=("default", "paper"),
+                   help="the experts' training recipe (train-expert --recipe)")
+    p.add_argument("--archs", type=comma_list, default=None,
+                   help="expert architectures, comma separated (cifarnet, cifarnet-bn, "
+                   "googlenet-xxs; default: the recipe's)")
     p.add_argument("--modalities", type=comma_list, default=("rgb", "depth", "flow"),
                    help="single modalities, comma separated; fusion sets are the prefixes "
                    "with two or more members")
@@ -44,8 +47,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="training steps of each expert")
     p.add_argument("--fusion-iters", type=positive_int, default=400,
                    help="stage-2 steps of MoDE and late fusion")
-    p.add_argument("--expert-lr", type=positive_float, default=0.001,
-                   help="experts' base learning rate")
+    p.add_argument("--expert-lr", type=positive_float, default=None,
+                   help="experts' base learning rate (default: the recipe's)")
     p.add_argument("--fusion-lr", type=positive_float, default=0.005,
                    help="stage-2 learning rate (the paper: 0.001 for 2500-10000 steps; "
                    "0.005 suits the default 400)")
@@ -68,9 +71,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from adafuse.engine.bench_report import report_benchmark
     from adafuse.engine.benchmark import BenchmarkConfig, run_benchmark
+    from adafuse.engine.train_expert import RECIPES
 
     cfg = BenchmarkConfig(
-        data=args.data, out=args.out, seeds=args.seeds, archs=args.archs,
+        data=args.data, out=args.out, seeds=args.seeds, recipe=args.recipe,
+        archs=args.archs or (RECIPES[args.recipe]["arch"],),
         modalities=args.modalities, expert_iters=args.expert_iters,
         fusion_iters=args.fusion_iters, expert_lr=args.expert_lr, fusion_lr=args.fusion_lr,
         scale=args.scale, jobs=args.jobs, channel_fusion=not args.no_channel_fusion,

@@ -160,9 +160,23 @@ class FusedDetector(nn.Module):
         return len(self.experts)
 
     def freeze_experts(self) -> None:
-        """No gradients into the experts (training stage 2: their learning rate is 0)."""
+        """No gradients into the experts (training stage 2: their learning rate is 0), and
+        their batch normalisation, if any, kept in eval mode: in train mode it would normalise
+        by each batch and update its running statistics, i.e. change the experts."""
         for p in self.experts.parameters():
             p.requires_grad_(False)
+        self._experts_frozen = True
+        self.train(self.training)
+
+    _experts_frozen = False
+
+    def train(self, mode: bool = True) -> FusedDetector:
+        super().train(mode)
+        if self._experts_frozen:
+            for m in self.experts.modules():
+                if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                    m.eval()
+        return self
 
     def expert_outputs(self, images: Sequence[Tensor], proposals: Sequence[Tensor]
                        ) -> list[ExpertOutput]:

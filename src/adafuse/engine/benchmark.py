@@ -56,11 +56,12 @@ class BenchmarkConfig:
     data: str
     out: str
     seeds: int = 1
-    archs: tuple[str, ...] = ("cifarnet",)
+    recipe: str = "default"  # the experts' (train-expert --recipe)
+    archs: tuple[str, ...] = ("cifarnet-bn",)  # the default recipe's
     modalities: tuple[str, ...] = ("rgb", "depth", "flow")
     expert_iters: int = 2000
     fusion_iters: int = 400
-    expert_lr: float = 0.001
+    expert_lr: float | None = None  # None: the recipe's
     # Stage 2 is 400 steps here, not the paper's 2500-10000 at 0.001: at 0.001 the gate barely
     # leaves uniform in 400 steps (default preset, RGB-D: MoDE AP 7.1 at 0.001, 10.7 at 0.005,
     # docs/results.md).
@@ -151,8 +152,9 @@ def plan_jobs(cfg: BenchmarkConfig) -> tuple[list[Job], list[dict[str, Any]]]:
                 name = f"{base}/{tag}"
                 jobs.append(Job(name=name, kind="expert", iters=cfg.expert_iters, settings={
                     **common, "modality": modality, "arch": arch, "seed": seed,
-                    "out": str(root / "runs" / name), "iters": cfg.expert_iters,
-                    "lr": cfg.expert_lr, "scale": cfg.scale, **no_augment}))
+                    "recipe": cfg.recipe, "out": str(root / "runs" / name),
+                    "iters": cfg.expert_iters, "lr": cfg.expert_lr, "scale": cfg.scale,
+                    **no_augment}))
                 group.append(f"runs/{name}")
                 return name
 

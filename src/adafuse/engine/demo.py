@@ -87,7 +87,7 @@ def run_demo(out: str | Path, *, quick: bool = False, jobs: int = 2, seed: int =
     data = _dataset(out, size, seed, progress, log)
     synth_s = time.perf_counter() - start
     cfg = BenchmarkConfig(data=str(data), out=str(out / "benchmark"), seeds=1,
-                          archs=("cifarnet",), modalities=("rgb", "depth", "flow"),
+                          archs=("cifarnet-bn",), modalities=("rgb", "depth", "flow"),
                           expert_iters=size.expert_iters, fusion_iters=size.fusion_iters,
                           fusion_lr=size.fusion_lr, val_images=size.val_images,
                           max_test_images=size.test_images, jobs=jobs, device=device,
