@@ -66,10 +66,12 @@ def main() -> None:
     p.add_argument("--iters", type=int, default=2000, help="training steps of every run")
     p.add_argument("--scale", type=float, default=1.0, help="image scale of training and test")
     p.add_argument("--jobs", type=int, default=2, help="runs trained at once")
+    p.add_argument("--threads", type=int, default=None,
+                   help="threads per run (default: the CPU count / --jobs)")
     args = p.parse_args()
 
     start = time.perf_counter()
-    threads = max(1, (os.cpu_count() or 1) // args.jobs)
+    threads = args.threads or max(1, (os.cpu_count() or 1) // args.jobs)
     with ThreadPoolExecutor(args.jobs) as pool:
         futures = {n: pool.submit(train, n, args, threads) for n in args.variants}
         reports = {n: f.result() for n, f in futures.items()}
