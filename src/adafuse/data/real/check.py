@@ -330,12 +330,16 @@ def _check_required_splits(report: CheckReport, where: Path) -> None:
 
 def _check_adafuse(path: Path, report: CheckReport, problems: ProblemLog, decode: bool,
                    progress: bool) -> None:
-    from adafuse.data.synth.dataset import load_annotations
+    from adafuse.data.synth.dataset import GENERATOR_NAME, load_annotations
 
     ann_path = path / "annotations.json"
     data = load_annotations(ann_path)
     info = data.get("info") if isinstance(data.get("info"), dict) else {}
     report.description = str(info.get("description", ""))
+    if info.get("generator") == GENERATOR_NAME:
+        from adafuse.data.synth.statistics import format_statistics
+
+        report.remarks.extend(format_statistics(data).splitlines())
     listed = data.get("modalities")
     if not isinstance(listed, dict) or not listed:
         problems.report(bad(ann_path, "no 'modalities' mapping (modality -> folder and "
