@@ -160,18 +160,19 @@ def test_converted_fixtures_train_an_expert(sources, tmp_path, capsys):
     io = tmp_path / "io"
     assert cli_main(["convert", "inoutdoor", str(sources["inoutdoor"]), str(io), "--size",
                      "96x54", "--quiet"]) == 0
-    assert cli_main(["train-expert", "--data", str(io), "--modality", "depth", "--arch",
-                     "cifarnet", "--out", str(tmp_path / "run"), "--iters", "3", "--workers",
+    # The default recipe runs on converted real data as it does on InOutDoor-Sim.
+    assert cli_main(["train-expert", "--data", str(io), "--modality", "depth",
+                     "--out", str(tmp_path / "run"), "--iters", "3", "--workers",
                      "0", "--quiet"]) == 0
     out = capsys.readouterr().out
-    assert "test AP at IoU 0.6 after 3 steps (cifarnet, depth)" in out
+    assert "test AP at IoU 0.6 after 3 steps (default recipe, cifarnet-bn, depth)" in out
     assert (tmp_path / "run" / "model.safetensors").is_file()
     rp = tmp_path / "rp"
     assert cli_main(["convert", "rgbd-people", str(sources["rgbd-people"]), str(rp),
                      "--train-per-camera", "7", "--val-per-camera", "2", "--test-per-camera",
                      "3", "--quiet"]) == 0
-    assert cli_main(["train-expert", "--data", str(rp), "--modality", "rgb", "--arch",
-                     "cifarnet", "--out", str(tmp_path / "run2"), "--iters", "3", "--workers",
+    assert cli_main(["train-expert", "--data", str(rp), "--modality", "rgb", "--recipe",
+                     "paper", "--out", str(tmp_path / "run2"), "--iters", "3", "--workers",
                      "0", "--no-test-eval", "--quiet"]) == 0
     log = (tmp_path / "run2" / "log.csv").read_text().splitlines()
     assert log[1].startswith("3,")
