@@ -30,7 +30,7 @@ from adafuse.engine.experts_io import (
     shared_proposals,
 )
 from adafuse.engine.fused_eval import detect_all
-from adafuse.engine.metrics import evaluate_by_condition
+from adafuse.engine.metrics import evaluate_by_condition, evaluate_by_size
 from adafuse.engine.train_expert import dataset_conditions
 from adafuse.engine.train_fusion import (
     build_fused_detector,
@@ -106,7 +106,9 @@ def evaluate_runs(
     ``corruption`` corrupts the raw sensor data of every frame before encoding (flow is
     computed from the corrupted RGB); see `adafuse.data.loader.DetectionDataset`.
 
-    Returns (report, frames): report["methods"][name] holds ``iou_0.6``/``iou_0.4`` tables,
+    Returns (report, frames): report["methods"][name] holds ``iou_0.6``/``iou_0.4`` tables
+    (overall and per condition), ``by_size_iou_0.6``/``by_size_iou_0.4`` (per person height
+    and distance, `adafuse.engine.metrics.evaluate_by_size`),
     ``mean_frame_weights_by_condition`` for fused methods and ``frames_without_input``.
     """
     dev = resolve_device(device)
@@ -183,6 +185,7 @@ def evaluate_runs(
                          device=dev, present_fn=present if drops else None,
                          max_images=max_images, progress=progress)
     conditions = dataset_conditions(dataset.parts[0])
+    height = dataset[0].size[0]
     report: dict[str, Any] = {
         "data": str(data), "split": split, "frames": len(next(iter(results.values())).frames),
         "drops": [vars(d) for d in drops], "runs": [str(d) for d in dirs], "methods": {}}
@@ -192,8 +195,11 @@ def evaluate_runs(
         if res.skipped:
             entry["why_no_input"] = res.skip_reason
         for iou in (0.6, 0.4):
-            by = evaluate_by_condition(res.image_results(), iou, conditions=conditions)
+            images = res.image_results()
+            by = evaluate_by_condition(images, iou, conditions=conditions)
             entry[f"iou_{iou}"] = {k: v.as_dict() for k, v in by.items()}
+            entry[f"by_size_iou_{iou}"] = {
+                k: v.as_dict() for k, v in evaluate_by_size(images, height, iou).items()}
         if name in fused and fused[name].method != "late":  # late fusion has no weights
             entry["mean_frame_weights_by_condition"] = mean_weights_by_condition(res)
         report["methods"][name] = entry
@@ -221,4 +227,12 @@ def format_report(report: dict[str, Any], iou: float = 0.6) -> str:
         table = entry[f"iou_{iou}"]
         lines.append(name.ljust(width) + "".join(f"{pct(table[s]['ap']):>14s}" for s in subsets)
                      + f"{pct(table['all']['recall']):>9s}{pct(table['all']['eer']):>7s}")
+    sized = [e.get(f"by_size_iou_{iou}") for e in methods.values()]
+    if all(sized):
+        bins = list(sized[0])
+        lines += ["", f"AP at IoU {iou} (percent) by person height (px at 480 rows) and "
+                  "distance", "method".ljust(width) + "".join(f"{b[:13]:>14s}" for b in bins)]
+        for name, table in zip(methods, sized, strict=True):
+            lines.append(name.ljust(width)
+                         + "".join(f"{pct(table[b]['ap']):>14s}" for b in bins))
     return "\n".join(lines)
