@@ -35,7 +35,7 @@ def _child(frames: int, size: str, workers: int | None) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, nargs="+", default=[120, 480])
+    parser.add_argument("--frames", type=int, nargs="+", default=[240, 1408])
     parser.add_argument("--size", default="640x480")
     parser.add_argument("--workers", type=int, default=None)
     parser.add_argument("--child", type=int, help=argparse.SUPPRESS)
@@ -44,7 +44,7 @@ def main() -> None:
         _child(args.child, args.size, args.workers)
         return
     # Warm the numba cache once so no size pays the one-off compilation.
-    subprocess.run([sys.executable, __file__, "--child", "8", "--size", "160x120"], check=True,
+    subprocess.run([sys.executable, __file__, "--child", "24", "--size", "160x120"], check=True,
                    capture_output=True)
     print(f"InOutDoor-Sim at {args.size}, default preset route")
     print(f"{'frames':>7} {'seconds':>8} {'frames/s':>9} {'peak MiB main':>14} "
