@@ -15,11 +15,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
-import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+
+from expert_runs import train_expert_run
 
 # name -> train-expert options (on top of --data, --modality, --iters, --scale).
 VARIANTS: dict[str, list[str]] = {
@@ -38,22 +38,9 @@ VARIANTS: dict[str, list[str]] = {
 
 
 def train(name: str, args: argparse.Namespace, threads: int) -> dict:
-    run = args.out / f"{args.modality}-{name}"
-    if not (run / "test_eval.json").is_file():
-        adafuse = Path(sys.executable).parent / "adafuse"
-        cmd = [str(adafuse), "train-expert", "--data", str(args.data), "--modality",
-               args.modality, "--out", str(run), "--iters", str(args.iters), "--scale",
-               str(args.scale), "--val-every", str(args.iters), "--quiet", *VARIANTS[name]]
-        if (run / "checkpoint.safetensors").is_file():
-            cmd.append("--resume")
-        args.out.mkdir(parents=True, exist_ok=True)
-        with open(args.out / f"{run.name}.log", "w") as log:
-            subprocess.run(cmd, check=True, stdout=log, stderr=subprocess.STDOUT,
-                           env={**os.environ, "OMP_NUM_THREADS": str(threads)})
-    report = json.loads((run / "test_eval.json").read_text())
-    report["images_per_second"] = json.loads((run / "summary.json").read_text())[
-        "images_per_second"]
-    return report
+    return train_expert_run(args.out / f"{args.modality}-{name}", [
+        "--data", str(args.data), "--modality", args.modality, "--iters", str(args.iters),
+        "--scale", str(args.scale), "--val-every", str(args.iters), *VARIANTS[name]], threads)
 
 
 def main() -> None:

@@ -18,11 +18,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+
+from expert_runs import train_expert_run
 
 
 def make_view(data: Path, view: Path, n_worlds: int) -> int:
@@ -47,18 +48,10 @@ def make_view(data: Path, view: Path, n_worlds: int) -> int:
 
 
 def train(view: Path, run: Path, args: argparse.Namespace, threads: int) -> dict:
-    if not (run / "test_eval.json").is_file():
-        adafuse = Path(sys.executable).parent / "adafuse"
-        cmd = [str(adafuse), "train-expert", "--data", str(view), "--modality", args.modality,
-               "--recipe", args.recipe, "--out", str(run), "--iters", str(args.iters),
-               "--scale", str(args.scale), "--val-every", str(args.iters), "--quiet"]
-        if (run / "checkpoint.safetensors").is_file():
-            cmd.append("--resume")
-        run.mkdir(parents=True, exist_ok=True)
-        with open(run.parent / f"{run.name}.log", "w") as log:
-            subprocess.run(cmd, check=True, stdout=log, stderr=subprocess.STDOUT,
-                           env={**os.environ, "OMP_NUM_THREADS": str(threads)})
-    return json.loads((run / "test_eval.json").read_text())
+    return train_expert_run(run, ["--data", str(view), "--modality", args.modality,
+                                  "--recipe", args.recipe, "--iters", str(args.iters),
+                                  "--scale", str(args.scale), "--val-every", str(args.iters)],
+                            threads)
 
 
 def main() -> None:

@@ -216,6 +216,23 @@ class UnknownArchitectureError(AdafuseError, ValueError):
     """An architecture name that is not in `ARCHITECTURES`."""
 
 
+def _with_linear_head(backbone: nn.Module, fc_dropout: float, relu_dropout: float,
+                      num_classes: int) -> FastRCNNExpert:
+    """CifarNet's head on ``backbone``: RoI max pool 6x6 at 1 / its stride, dropout, then the
+    class and box layers straight on the pooled maps (no hidden FC layer)."""
+    head = FastRCNNHead(
+        backbone.out_channels,
+        spatial_scale=1.0 / backbone.stride,
+        pool_size=6,
+        conv_channels=None,
+        fc_dims=(),
+        fc_dropout=fc_dropout,
+        relu_dropout=relu_dropout,
+        num_classes=num_classes,
+    )
+    return FastRCNNExpert(backbone, head)
+
+
 def build_cifarnet_expert(
     in_channels: int = 3,
     fc_dropout: float = 0.5,
@@ -229,17 +246,7 @@ def build_cifarnet_expert(
     backbone = CifarNetBackbone(
         in_channels=in_channels, relu_dropout=relu_dropout, input_std=input_std
     )
-    head = FastRCNNHead(
-        backbone.out_channels,
-        spatial_scale=1.0 / backbone.stride,
-        pool_size=6,
-        conv_channels=None,
-        fc_dims=(),
-        fc_dropout=fc_dropout,
-        relu_dropout=relu_dropout,
-        num_classes=num_classes,
-    )
-    return FastRCNNExpert(backbone, head)
+    return _with_linear_head(backbone, fc_dropout, relu_dropout, num_classes)
 
 
 def build_cifarnet_bn_expert(
@@ -252,17 +259,7 @@ def build_cifarnet_bn_expert(
     map at 1/8 -> class (2) and box (8) FC, the CifarNet head, so the gate reads the same
     (64, 6, 6) maps per region."""
     backbone = CifarNetBNBackbone(in_channels=in_channels, relu_dropout=relu_dropout)
-    head = FastRCNNHead(
-        backbone.out_channels,
-        spatial_scale=1.0 / backbone.stride,
-        pool_size=6,
-        conv_channels=None,
-        fc_dims=(),
-        fc_dropout=fc_dropout,
-        relu_dropout=relu_dropout,
-        num_classes=num_classes,
-    )
-    return FastRCNNExpert(backbone, head)
+    return _with_linear_head(backbone, fc_dropout, relu_dropout, num_classes)
 
 
 def build_googlenet_xxs_expert(
