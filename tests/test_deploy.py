@@ -342,7 +342,7 @@ def test_detector_is_exported_lazily():
 
 # -- shipped models --------------------------------------------------------------------------
 
-EXPECTED_AP = {"mode-rgbd-cifarnet": 15.6, "cifarnet-rgb": 1.7, "cifarnet-depth": 15.7}
+EXPECTED_AP = {"mode-rgbd-cifarnet": 61.2, "cifarnet-rgb": 50.0, "cifarnet-depth": 58.1}
 
 
 def test_shipped_models_load_and_carry_their_cards(tiny_data):
@@ -356,10 +356,11 @@ def test_shipped_models_load_and_carry_their_cards(tiny_data):
         manifest = json.loads((zoo_dir() / name / "model.json").read_text())
         assert round(100 * manifest["metrics"]["ap_iou_0.6"]["all"], 1) == ap
         card = (zoo_dir() / name / "README.md").read_text()
-        assert f"| all | {ap} |" in card and "--iters 2000" in card and "seed: 0" in card
+        assert f"| all | {ap} |" in card and "--iters 6000" in card and "seed: 0" in card
         assert "/tmp" not in json.dumps(manifest)  # self-contained: no run paths
     mode = models["mode-rgbd-cifarnet"]
     assert mode.method == "mode" and mode.modalities == ("rgb", "depth")
+    assert mode.arch == "cifarnet-bn" and mode.scale == 0.5  # the default recipe's experts
     for k, name in enumerate(("cifarnet-rgb", "cifarnet-depth")):
         a, b = mode.experts[k].state_dict(), models[name].experts[0].state_dict()
         assert all(torch.equal(a[t], b[t]) for t in a)
@@ -414,8 +415,9 @@ def test_wrong_shapes_missing_tensors_and_flipped_bytes_are_caught(shipped_copy)
                                            r"head\.cls_score\.weight has shape \(3, 2304\)"):
         load_model(shipped_copy)
     expert.write_bytes(original)
-    _rewrite_tensors(expert, lambda t: t.pop("backbone.conv3.bias"))
-    with pytest.raises(AdafuseError, match="expert-depth.safetensors: missing tensors.*conv3"):
+    _rewrite_tensors(expert, lambda t: t.pop("backbone.layers.9.weight"))  # the third conv
+    with pytest.raises(AdafuseError,
+                       match=r"expert-depth.safetensors: missing tensors.*layers\.9"):
         load_model(shipped_copy)
     expert.write_bytes(original)
     _rewrite_tensors(expert, lambda t: t.__setitem__("extra", torch.zeros(1)))
