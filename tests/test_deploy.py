@@ -342,7 +342,7 @@ def test_detector_is_exported_lazily():
 
 # -- shipped models --------------------------------------------------------------------------
 
-EXPECTED_AP = {"mode-rgbd-cifarnet": 61.2, "cifarnet-rgb": 50.0, "cifarnet-depth": 58.1}
+EXPECTED_AP = {"mode-rgbd-cifarnet": 64.2, "cifarnet-rgb": 50.0, "cifarnet-depth": 58.1}
 
 
 def test_shipped_models_load_and_carry_their_cards(tiny_data):
@@ -357,6 +357,7 @@ def test_shipped_models_load_and_carry_their_cards(tiny_data):
         assert round(100 * manifest["metrics"]["ap_iou_0.6"]["all"], 1) == ap
         card = (zoo_dir() / name / "README.md").read_text()
         assert f"| all | {ap} |" in card and "--iters 6000" in card and "seed: 0" in card
+        assert ("--iters 1500" in card) == (name == "mode-rgbd-cifarnet")  # its gate
         assert "/tmp" not in json.dumps(manifest)  # self-contained: no run paths
     mode = models["mode-rgbd-cifarnet"]
     assert mode.method == "mode" and mode.modalities == ("rgb", "depth")
