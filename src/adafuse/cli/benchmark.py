@@ -45,13 +45,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "with two or more members")
     p.add_argument("--expert-iters", type=positive_int, default=2000,
                    help="training steps of each expert")
-    p.add_argument("--fusion-iters", type=positive_int, default=400,
+    p.add_argument("--fusion-iters", type=positive_int, default=1500,
                    help="stage-2 steps of MoDE and late fusion")
     p.add_argument("--expert-lr", type=positive_float, default=None,
                    help="experts' base learning rate (default: the recipe's)")
     p.add_argument("--fusion-lr", type=positive_float, default=0.005,
                    help="stage-2 learning rate (the paper: 0.001 for 2500-10000 steps; "
-                   "0.005 suits the default 400)")
+                   "0.005 suits the default 1500)")
     p.add_argument("--scale", type=positive_float, default=1.0,
                    help="resize factor of all images (e.g. 0.5 for faster CPU training)")
     p.add_argument("--no-channel-fusion", action="store_true",

@@ -60,11 +60,12 @@ class BenchmarkConfig:
     archs: tuple[str, ...] = ("cifarnet-bn",)  # the default recipe's
     modalities: tuple[str, ...] = ("rgb", "depth", "flow")
     expert_iters: int = 2000
-    fusion_iters: int = 400
+    fusion_iters: int = 1500
     expert_lr: float | None = None  # None: the recipe's
-    # Stage 2 is 400 steps here, not the paper's 2500-10000 at 0.001: at 0.001 the gate barely
-    # leaves uniform in 400 steps (default preset, RGB-D: MoDE AP 7.1 at 0.001, 10.7 at 0.005,
-    # docs/results.md).
+    # Stage 2 is 1500 steps at 0.005 here, not the paper's 2500-10000 at 0.001: at 0.001 the
+    # gate barely leaves uniform in 400 steps (format-1 data: MoDE AP 7.1 at 0.001, 10.7 at
+    # 0.005), and on v2 with default-recipe experts 1500 steps beat 400 (MoDE 64.2 against
+    # 61.2; docs/results.md, "A longer stage 2").
     fusion_lr: float = 0.005
     scale: float = 1.0
     jobs: int = 2
