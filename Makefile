@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml constraints.txt
 ## venv: create .venv with adafuse and the tested versions of its dependencies (constraints.txt)
 venv: $(STAMP)
 
-## demo: dataset, every expert and fusion, evaluation and report into demo/ (~9 min, 2 cores)
+## demo: dataset, every expert and fusion, evaluation and report into demo/ (~7 min, 2 cores)
 demo: $(STAMP)
 	$(BIN)/adafuse demo --out demo
 

@@ -17,7 +17,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "demo",
         help="build a small InOutDoor-Sim, train every expert and fusion, evaluate, and "
-        "write a report (about 9 minutes on 2 CPU cores; --quick about 3)",
+        "write a report (about 7 minutes on 2 CPU cores; --quick about 3)",
         description="The paper's experiment end to end on a small InOutDoor-Sim: generate "
         "the dataset into OUT/inoutdoor-sim, run `adafuse benchmark` with one seed into "
         "OUT/benchmark (RGB, depth and flow CifarNet experts; for RGB-D and RGB-D-OF "

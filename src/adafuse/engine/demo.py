@@ -3,9 +3,10 @@
 Builds the dataset (`adafuse.data.synth`), runs the benchmark with one seed
 (`adafuse.engine.benchmark`: every expert, channel fusion, MoDE, late fusion, average and
 switching for RGB-D and RGB-D-OF), and writes the report folder (tables, figures,
-index.html). Sizes are chosen for a 2-core CPU: `DEMO_SIZES` ``standard`` took 8.8 minutes
-(the target is at most 15), ``quick`` 3.2. Rerunning reuses the dataset, the trained runs and
-the evaluation.
+index.html). Sizes are chosen for a 2-core CPU: `DEMO_SIZES` ``standard`` took 7.3 minutes
+with the default recipe's experts on InOutDoor-Sim v2 (the target is at most 15; the paper
+recipe's took 8.8 on format-1 data), ``quick`` 3.2 then (not re-measured). Rerunning reuses
+the dataset, the trained runs and the evaluation.
 """
 
 from __future__ import annotations
@@ -37,9 +38,9 @@ class DemoSize:
     test_images: int  # evenly spaced test frames evaluated
 
 
-# Sized for 2 CPU cores: two experts train at about 4.5 steps/s each side by side, and the
-# evaluation of all 13 methods costs about 4.5 s per 320x240 frame (weak experts score a large
-# share of the 24k windows above 0.05, and all of those reach every fusion).
+# Sized for 2 CPU cores: the whole plan (5 experts, 6 fusions) trains at about 12-15 steps/s
+# with two runs side by side, and the evaluation of all 13 methods costs about 1.5 s per
+# 320x240 frame (default-recipe experts, v2 data: 6.1 min training, 1.0 min evaluation).
 DEMO_SIZES = {
     "standard": DemoSize(frames=400, worlds=(8, 2, 2), width=320, height=240,
                          expert_iters=600, fusion_iters=300, fusion_lr=0.005, val_images=10,
