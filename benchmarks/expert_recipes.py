@@ -14,12 +14,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from expert_runs import train_expert_run
+from expert_runs import add_run_options, threads_per_run, train_expert_run
 
 # name -> train-expert options (on top of --data, --modality, --iters, --scale).
 VARIANTS: dict[str, list[str]] = {
@@ -49,16 +48,11 @@ def main() -> None:
     p.add_argument("--data", required=True, type=Path, help="dataset folder")
     p.add_argument("--out", required=True, type=Path, help="output folder (reused)")
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
-    p.add_argument("--modality", default="rgb")
-    p.add_argument("--iters", type=int, default=2000, help="training steps of every run")
-    p.add_argument("--scale", type=float, default=1.0, help="image scale of training and test")
-    p.add_argument("--jobs", type=int, default=2, help="runs trained at once")
-    p.add_argument("--threads", type=int, default=None,
-                   help="threads per run (default: the CPU count / --jobs)")
+    add_run_options(p)
     args = p.parse_args()
 
     start = time.perf_counter()
-    threads = args.threads or max(1, (os.cpu_count() or 1) // args.jobs)
+    threads = threads_per_run(args)
     with ThreadPoolExecutor(args.jobs) as pool:
         futures = {n: pool.submit(train, n, args, threads) for n in args.variants}
         reports = {n: f.result() for n, f in futures.items()}

@@ -27,3 +27,18 @@ def train_expert_run(run: Path, options: list[str], threads: int) -> dict:
     report["images_per_second"] = json.loads((run / "summary.json").read_text())[
         "images_per_second"]
     return report
+
+
+def add_run_options(p) -> None:
+    """The options every compared run shares: modality, steps, scale, and how many run at
+    once on how many threads."""
+    p.add_argument("--modality", default="rgb")
+    p.add_argument("--iters", type=int, default=2000, help="training steps of every run")
+    p.add_argument("--scale", type=float, default=1.0, help="image scale of training and test")
+    p.add_argument("--jobs", type=int, default=2, help="runs trained at once")
+    p.add_argument("--threads", type=int, default=None,
+                   help="threads per run (default: the CPU count / --jobs)")
+
+
+def threads_per_run(args) -> int:
+    return args.threads or max(1, (os.cpu_count() or 1) // args.jobs)

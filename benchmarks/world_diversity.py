@@ -17,13 +17,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from expert_runs import train_expert_run
+from expert_runs import add_run_options, threads_per_run, train_expert_run
 
 
 def make_view(data: Path, view: Path, n_worlds: int) -> int:
@@ -61,17 +60,12 @@ def main() -> None:
     p.add_argument("--out", required=True, type=Path, help="output folder (reused)")
     p.add_argument("--worlds", type=int, nargs="+", default=[2, 6, 16],
                    help="numbers of training worlds to compare")
-    p.add_argument("--modality", default="rgb")
     p.add_argument("--recipe", default="default", help="train-expert --recipe (its arch)")
-    p.add_argument("--iters", type=int, default=2000, help="training steps of every run")
-    p.add_argument("--scale", type=float, default=1.0, help="image scale of training and test")
-    p.add_argument("--jobs", type=int, default=2, help="runs trained at once")
-    p.add_argument("--threads", type=int, default=None,
-                   help="threads per run (default: the CPU count / --jobs)")
+    add_run_options(p)
     args = p.parse_args()
 
     start = time.perf_counter()
-    threads = args.threads or max(1, (os.cpu_count() or 1) // args.jobs)
+    threads = threads_per_run(args)
     views = {n: args.out / f"data-w{n}" for n in args.worlds}
     frames = {n: make_view(args.data, views[n], n) for n in args.worlds}
     with ThreadPoolExecutor(args.jobs) as pool:
