@@ -7,6 +7,8 @@ was missing hatched. Input: the per-frame records ``adafuse evaluate --out`` wri
 
 `plot_pr_curves`: precision against recall of several methods in one plot.
 
+`plot_training_curves`: a training run's loss and validation AP over steps, from its log.csv.
+
 `plot_qualitative_frames`: the paper's Fig. 4 — for one frame per condition, RGB beside
 colourised depth, a method's detections with their score and per-expert gate weights, the
 ground truth dashed.
@@ -24,7 +26,7 @@ import numpy as np
 from adafuse.core.errors import AdafuseError
 
 __all__ = ["CONDITION_COLOURS", "pick_frames_per_condition", "plot_gate_timeline",
-           "plot_pr_curves", "plot_qualitative_frames"]
+           "plot_pr_curves", "plot_qualitative_frames", "plot_training_curves"]
 
 CONDITION_COLOURS = {"bright_indoor": "#fff3b0", "dark_indoor": "#b8b8d8",
                      "outdoor": "#c6e8c6", "motion_blur": "#f4c7c3", "unknown": "#eeeeee"}
@@ -217,3 +219,34 @@ def plot_qualitative_frames(root: str | Path, frames: Sequence[dict[str, Any]],
                  "initial), ground truth dashed", fontsize=10)
     fig.tight_layout()
     return _save(fig, out)
+
+
+def plot_training_curves(log_csv: Path, out: Path, title: str) -> Path | None:
+    """RUN_DIR/curves.png: the training loss and the validation AP over steps, from log.csv."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not log_csv.is_file():
+        return None
+    with open(log_csv) as fh:
+        rows = list(csv.DictReader(fh))
+    loss = [(int(r["step"]), float(r["loss"])) for r in rows if r.get("loss")]
+    val = [(int(r["step"]), 100 * float(r["val_ap"])) for r in rows if r.get("val_ap")]
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    if loss:
+        ax.plot(*zip(*loss, strict=True), color="tab:blue", lw=1)
+    ax.set(xlabel="step", ylabel="training loss", title=title)
+    ax.yaxis.label.set_color("tab:blue")
+    right = ax.twinx()
+    if val:
+        right.plot(*zip(*val, strict=True), "o-", color="tab:red")
+    right.set_ylabel("validation AP @0.6 (%)", color="tab:red")
+    right.set_ylim(bottom=0)
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out

@@ -71,6 +71,7 @@ from adafuse.engine.metrics import (
     evaluate_by_condition,
     evaluate_by_size,
 )
+from adafuse.engine.plots import plot_training_curves
 from adafuse.models import ARCHITECTURES, FastRCNNExpert, build_expert, fast_rcnn_loss
 from adafuse.models.losses import FastRCNNLoss
 from adafuse.ops import RegionSampler, SlidingWindowProposals, geometric_heights
@@ -87,7 +88,6 @@ __all__ = [
     "build_scheduler",
     "build_train_config",
     "config_from_run",
-    "plot_training_curves",
     "detect_dataset",
     "evaluate_expert",
     "train_expert",
@@ -141,6 +141,8 @@ class TrainExpertConfig:
     modality: str
     arch: str
     out: str
+    # The field defaults are the paper recipe's, so that the config.json of a run made before
+    # recipes existed reads back as what it was; build_train_config starts from "default".
     recipe: str = "paper"
     iters: int = 2000
     optimizer: str = "sgd"
@@ -392,13 +394,18 @@ class TrainResult:
     images_per_second: float = 0.0
 
 
+def _first_conv(model: FastRCNNExpert) -> tuple[nn.Conv2d, set[int]]:
+    """The backbone's first convolution (its own learning-rate factor) and its parameter ids."""
+    first = next(m for m in model.backbone.modules() if isinstance(m, nn.Conv2d))
+    return first, {id(p) for p in first.parameters()}
+
+
 def build_optimizer(model: FastRCNNExpert, cfg: TrainExpertConfig) -> torch.optim.Optimizer:
     """SGD with the release's parameter groups (`_param_groups`), or AdamW (decoupled weight
     decay on weights; none on biases and normalisation parameters, as is usual for AdamW)."""
     if cfg.optimizer == "sgd":
         return torch.optim.SGD(_param_groups(model, cfg), lr=cfg.lr, momentum=cfg.momentum)
-    first = next(m for m in model.backbone.modules() if isinstance(m, nn.Conv2d))
-    first_ids = {id(p) for p in first.parameters()}
+    first, first_ids = _first_conv(model)
     named = [(n, p) for n, p in model.named_parameters() if id(p) not in first_ids]
     groups = [
         {"params": list(first.parameters()), "lr": cfg.lr * cfg.first_conv_lr_mult,
@@ -430,8 +437,7 @@ def _param_groups(model: FastRCNNExpert, cfg: TrainExpertConfig) -> list[dict[st
     """SGD groups: the backbone's first conv (lr x ``first_conv_lr_mult``, see
     ARCH_SOLVER_DEFAULTS), other weights (lr), other biases (2 lr, Fast R-CNN's ``lr_mult: 2``).
     The same weight decay everywhere (the prototxts leave ``decay_mult`` at 1)."""
-    first = next(m for m in model.backbone.modules() if isinstance(m, nn.Conv2d))
-    first_ids = {id(p) for p in first.parameters()}
+    first, first_ids = _first_conv(model)
     named = list(model.named_parameters())
     groups = [
         {"params": list(first.parameters()), "lr": cfg.lr * cfg.first_conv_lr_mult},
@@ -643,37 +649,6 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
             "val_history": result.val_history,
         })
     return result
-
-
-def plot_training_curves(log_csv: Path, out: Path, title: str) -> Path | None:
-    """RUN_DIR/curves.png: the training loss and the validation AP over steps, from log.csv."""
-    import csv
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    if not log_csv.is_file():
-        return None
-    with open(log_csv) as fh:
-        rows = list(csv.DictReader(fh))
-    loss = [(int(r["step"]), float(r["loss"])) for r in rows if r.get("loss")]
-    val = [(int(r["step"]), 100 * float(r["val_ap"])) for r in rows if r.get("val_ap")]
-    fig, ax = plt.subplots(figsize=(6.4, 3.6))
-    if loss:
-        ax.plot(*zip(*loss, strict=True), color="tab:blue", lw=1)
-    ax.set(xlabel="step", ylabel="training loss", title=title)
-    ax.yaxis.label.set_color("tab:blue")
-    right = ax.twinx()
-    if val:
-        right.plot(*zip(*val, strict=True), "o-", color="tab:red")
-    right.set_ylabel("validation AP @0.6 (%)", color="tab:red")
-    right.set_ylim(bottom=0)
-    fig.tight_layout()
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
 
 
 def config_from_run(run_dir: str | Path, **overrides: Any) -> TrainExpertConfig:
