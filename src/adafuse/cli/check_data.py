@@ -12,8 +12,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "check-data",
-        help="validate a dataset folder (adafuse format, InOutDoor, RGB-D People, own data) "
-        "and print a summary",
+        help="validate a dataset folder (adafuse format, InOutDoor, RGB-D People, KAIST, "
+        "LLVIP, own data) and print a summary",
         description="Validate a dataset folder and print frames, people, ignored people, "
         "modalities, image sizes, splits and every problem found (file and line). Checks a "
         "converted or synthetic dataset, or a source folder before conversion (read with the "

@@ -22,8 +22,8 @@ def _common(p: argparse.ArgumentParser) -> None:
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "convert",
-        help="convert a real dataset (InOutDoor, RGB-D People, your own) into the project's "
-        "dataset format",
+        help="convert a real dataset (InOutDoor, RGB-D People, KAIST, LLVIP, your own) into "
+        "the project's dataset format",
         description="Convert a downloaded real dataset into the format adafuse synth writes "
         "(annotations.json, rgb/, depth/ PNGs), so that training and evaluation run on it "
         "unchanged. The dataset is written to a hidden folder beside DST and renamed at the "
@@ -81,6 +81,53 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                     help="test frames per camera")
     rp.set_defaults(func=run)
 
+    ka = kinds.add_parser(
+        "kaist", formatter_class=HelpFormatter,
+        help="KAIST Multispectral Pedestrian (images/setXX/VYYY/{visible,lwir}/*.jpg, "
+        "annotations/setXX/VYYY/*.txt in bbGt version 3)",
+        description="Convert KAIST Multispectral Pedestrian: colour as rgb, LWIR as thermal, "
+        "sets 00-05 train and 06-11 test, day/night per frame, the reasonable protocol "
+        "(person, >= 55 px tall, occlusion none or partial; everything else ignored).")
+    _common(ka)
+    ka.add_argument("--annotations", default=None, metavar="DIR",
+                    help="read the annotations from DIR instead of SRC/annotations (the same "
+                    "bbGt format, setXX/VYYY/IZZZZZ.txt or setXX_VYYY_IZZZZZ.txt: the "
+                    "sanitized or improved annotations); frames without a file there are left "
+                    "out")
+    ka.add_argument("--test-every", type=positive_int, default=1, metavar="N",
+                    help="keep test frames n with (n + 1) %% N == 0; 20: the standard "
+                    "2,252-frame test subset")
+    ka.add_argument("--train-every", type=positive_int, default=1, metavar="N",
+                    help="the same for the training sets (2: the common train-all-02)")
+    ka.add_argument("--val-videos", default=None, metavar="setXX/VYYY,...",
+                    help="training videos forming the validation split (default: the last "
+                    "video of the last day and of the last night training set)")
+    ka.add_argument("--min-height", type=positive_float, default=55.0,
+                    help="reasonable protocol: smallest counted box height in pixels")
+    ka.add_argument("--border", type=float, default=5.0,
+                    help="reasonable protocol: counted boxes lie this many pixels inside the "
+                    "image")
+    ka.set_defaults(func=run)
+
+    lv = kinds.add_parser(
+        "llvip", formatter_class=HelpFormatter,
+        help="LLVIP (visible/{train,test}/*.jpg, infrared/{train,test}/*.jpg, "
+        "Annotations/*.xml)",
+        description="Convert LLVIP: colour as rgb, infrared as thermal, the release's "
+        "train/test split and a validation split of seeded blocks of consecutive train "
+        "frames.")
+    _common(lv)
+    lv.add_argument("--val-fraction", type=positive_float, default=0.1,
+                    help="fraction of the train blocks forming the validation split")
+    lv.add_argument("--val-block", type=positive_int, default=100, metavar="N",
+                    help="consecutive train frames (by name) per block")
+    lv.add_argument("--val-seed", type=non_negative_int, default=0,
+                    help="seed of the validation block draw")
+    lv.add_argument("--size", default=None, metavar="WxH",
+                    help="resize images (and boxes) to this size (default: as released, "
+                    "1280x1024)")
+    lv.set_defaults(func=run)
+
     own = kinds.add_parser(
         "own", aliases=["coco"], formatter_class=HelpFormatter,
         help="your own recordings: COCO annotations.json, rgb/, depth/, other modality "
@@ -131,6 +178,25 @@ def run(args: argparse.Namespace) -> int:
         summary = convert_rgbd_people(args.src, args.dst, options=options,
                                       overwrite=args.overwrite, problems=problems,
                                       progress=progress)
+    elif args.dataset == "kaist":
+        from adafuse.data.real.kaist import KaistOptions, convert_kaist
+
+        videos = None if args.val_videos is None else tuple(
+            v.strip() for v in args.val_videos.split(",") if v.strip())
+        options = KaistOptions(
+            annotations=args.annotations, test_every=args.test_every,
+            train_every=args.train_every, val_videos=videos, min_height=args.min_height,
+            border=args.border)
+        summary = convert_kaist(args.src, args.dst, options=options, overwrite=args.overwrite,
+                                problems=problems, progress=progress)
+    elif args.dataset == "llvip":
+        from adafuse.data.real.llvip import LLVIPOptions, convert_llvip
+
+        options = LLVIPOptions(
+            val_fraction=args.val_fraction, val_block=args.val_block, val_seed=args.val_seed,
+            size=None if args.size is None else parse_size(args.size, "--size"))
+        summary = convert_llvip(args.src, args.dst, options=options, overwrite=args.overwrite,
+                                problems=problems, progress=progress)
     else:
         from adafuse.data.real.own_data import OwnDataOptions, convert_own
 

@@ -149,7 +149,12 @@ def _run_folders(args: argparse.Namespace) -> int:
         write_coco_results,
     )
     from adafuse.engine.common import write_json
-    from adafuse.engine.evaluate import evaluate_runs, format_report, parse_sensor_drop
+    from adafuse.engine.evaluate import (
+        evaluate_runs,
+        format_lamr_report,
+        format_report,
+        parse_sensor_drop,
+    )
 
     if args.data is None:
         raise AdafuseError("run folders need --data DIR (the dataset they are evaluated on)")
@@ -168,6 +173,8 @@ def _run_folders(args: argparse.Namespace) -> int:
                                    device=args.device, max_images=args.max_images,
                                    progress=not args.quiet, variants=not args.no_variants)
     print(format_report(report, 0.6))
+    print()
+    print(format_lamr_report(report))
     for name, entry in report["methods"].items():
         if entry.get("frames_without_input"):
             print(f"  {name}: no input on {entry['frames_without_input']} frames "

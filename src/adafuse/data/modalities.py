@@ -15,6 +15,11 @@ Encodings (docs/dataset.md, "Modality inputs"):
   (channels u, v, magnitude; zero flow (128, 128, 0) on a sequence's first frame; cached).
 * ``rgb+depth``: the two stacked, 6 channels (BGR then jet BGR) for channel (early) fusion.
 * ``rgb+depth+flow``: those six, then the flow channels: channel fusion of RGB-D-OF (9).
+* ``thermal``: the LWIR image (`adafuse.data.encoders.thermal_to_8bit`: 8-bit as stored,
+  16-bit raw stretched per frame between its 1st and 99th percentile) as grey in all three
+  channels; a measurement of temperature, not colour, so training flips it but never
+  colour-jitters it.
+* ``rgb+thermal``: RGB as BGR then thermal, 6 channels, for channel fusion of RGB-T.
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ import cv2
 import numpy as np
 
 from adafuse.core.errors import AdafuseError
-from adafuse.data.encoders import DEPTH_FAR_M, DEPTH_NEAR_M, depth_to_jet
+from adafuse.data.encoders import DEPTH_FAR_M, DEPTH_NEAR_M, depth_to_jet, thermal_to_8bit
 from adafuse.data.flow import FlowCache
 
 __all__ = [
@@ -40,9 +45,12 @@ __all__ = [
     "encode_flow_frame",
     "encode_rgb",
     "encode_rgb_depth",
+    "encode_rgb_thermal",
+    "encode_thermal",
     "get_modality",
     "pixel_means",
     "read_depth_mm",
+    "read_thermal",
 ]
 
 # Fast R-CNN's ImageNet pixel means in BGR order, also subtracted from jet depth and flow
@@ -162,6 +170,37 @@ def encode_rgb_depth_flow(ctx: FrameContext) -> np.ndarray:
     return np.concatenate((encode_rgb_depth(ctx), encode_flow_frame(ctx)), axis=2)
 
 
+def read_thermal(path: Path) -> np.ndarray:
+    """(H, W) uint8 or uint16 as stored; a 3-channel file (the JPEGs of KAIST and LLVIP store
+    the grey LWIR image in three equal channels) gives its first channel."""
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise AdafuseError(f"{path}: missing or unreadable thermal image")
+    if img.ndim == 3:
+        img = img[..., 0]
+    if img.dtype not in (np.uint8, np.uint16):
+        raise AdafuseError(f"{path}: thermal must be an 8- or 16-bit image, got {img.dtype}")
+    return img
+
+
+def encode_thermal(ctx: FrameContext) -> np.ndarray:
+    """(H, W, 3) uint8: the 8-bit thermal grey level (`thermal_to_8bit`) in every channel, so
+    that the 3-channel experts (and their pixel means) take it as they take a grey photo."""
+    grey = thermal_to_8bit(read_thermal(ctx.path("thermal")))
+    return np.ascontiguousarray(np.repeat(grey[..., None], 3, axis=2))
+
+
+def encode_rgb_thermal(ctx: FrameContext) -> np.ndarray:
+    """(H, W, 6) uint8: RGB as BGR (channels 0-2), then thermal grey (channels 3-5)."""
+    rgb, thermal = encode_rgb(ctx), encode_thermal(ctx)
+    if rgb.shape != thermal.shape:
+        raise AdafuseError(
+            f"{ctx.path('rgb')} and {ctx.path('thermal')} differ in size: {rgb.shape[:2]} vs "
+            f"{thermal.shape[:2]}"
+        )
+    return np.concatenate((rgb, thermal), axis=2)
+
+
 MODALITIES: dict[str, Modality] = {
     "rgb": Modality(encode=encode_rgb, sources=("rgb",), camera_groups=(0,)),
     "depth": Modality(encode=encode_depth, sources=("depth",)),
@@ -172,6 +211,10 @@ MODALITIES: dict[str, Modality] = {
     "rgb+depth+flow": Modality(encode=encode_rgb_depth_flow, sources=("rgb", "depth"),
                                channels=9, needs_flow=True, camera_groups=(0,),
                                horizontal_motion_channels=(6,)),
+    # Thermal grey levels are temperatures: no camera_groups, so never colour-jittered.
+    "thermal": Modality(encode=encode_thermal, sources=("thermal",)),
+    "rgb+thermal": Modality(encode=encode_rgb_thermal, sources=("rgb", "thermal"), channels=6,
+                            camera_groups=(0,)),
 }
 
 

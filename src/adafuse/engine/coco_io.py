@@ -546,13 +546,13 @@ def format_results_report(report: Mapping[str, Any]) -> str:
     t = report["score_threshold"]
     head = (f"{'subset':16s}{'frames':>7s}{'people':>7s}{'ignored':>8s}{'AP':>7s}{'AP07':>7s}"
             f"{'AP101':>7s}{'recall':>7s}{'EER':>7s}{f'P@{t:g}':>7s}{f'R@{t:g}':>7s}"
-            f"{f'F1@{t:g}':>7s}{'COCO':>7s}{'AP50':>7s}")
+            f"{f'F1@{t:g}':>7s}{'COCO':>7s}{'AP50':>7s}{'LAMR':>7s}")
 
     def row(name: str, r: Mapping[str, Any]) -> str:
         return (f"{name[:15]:16s}{r['num_images']:7d}{r['num_gt']:7d}{r['num_ignored']:8d}"
                 + "".join(f"{pct(r[k]):>7s}" for k in (
                     "ap", "ap_voc07", "ap_101", "recall", "eer", "precision_at", "recall_at",
-                    "f1_at", "coco_ap", "coco_ap50")))
+                    "f1_at", "coco_ap", "coco_ap50", "lamr")))
 
     split = f"{report['split']} split" if report["split"] else "all images"
     lines = [f"{report['detections']} against {report['gt']} ({split})",
@@ -561,7 +561,8 @@ def format_results_report(report: Mapping[str, Any]) -> str:
              f"{report['num_ignored_detections']} on ignored people"
              + (f", {report['detections_outside_split']} outside the split left out"
                 if report["detections_outside_split"] else ""),
-             "percent; COCO = AP at IoU 0.50:0.95 by pycocotools, AP50 at 0.5", head,
+             "percent; COCO = AP at IoU 0.50:0.95 by pycocotools, AP50 at 0.5; LAMR = "
+             "log-average miss rate over FPPI 1e-2..1e0 at this IoU (lower is better)", head,
              row("all", report)]
     for name, r in report.get("by_condition", {}).items():
         lines.append(row(name, r))

@@ -39,7 +39,11 @@ from adafuse.engine.train_fusion import (
     mean_weights_by_condition,
 )
 
-__all__ = ["SensorDrop", "evaluate_runs", "format_report", "parse_sensor_drop"]
+__all__ = ["LAMR_IOU", "SensorDrop", "evaluate_runs", "format_lamr_report", "format_report",
+           "parse_sensor_drop"]
+
+# The IoU at which pedestrian benchmarks report the log-average miss rate.
+LAMR_IOU = 0.5
 
 
 @dataclass(frozen=True)
@@ -107,8 +111,9 @@ def evaluate_runs(
     computed from the corrupted RGB); see `adafuse.data.loader.DetectionDataset`.
 
     Returns (report, frames): report["methods"][name] holds ``iou_0.6``/``iou_0.4`` tables
-    (overall and per condition), ``by_size_iou_0.6``/``by_size_iou_0.4`` (per person height
-    and distance, `adafuse.engine.metrics.evaluate_by_size`),
+    (overall and per condition; ``iou_0.5`` too, for the log-average miss rate ``lamr``),
+    ``by_size_iou_0.6``/``by_size_iou_0.4`` (per person height and distance,
+    `adafuse.engine.metrics.evaluate_by_size`),
     ``mean_frame_weights_by_condition`` for fused methods and ``frames_without_input``.
     """
     dev = resolve_device(device)
@@ -194,12 +199,16 @@ def evaluate_runs(
                                  "frames_without_input": res.skipped}
         if res.skipped:
             entry["why_no_input"] = res.skip_reason
+        images = res.image_results()
         for iou in (0.6, 0.4):
-            images = res.image_results()
             by = evaluate_by_condition(images, iou, conditions=conditions)
             entry[f"iou_{iou}"] = {k: v.as_dict() for k, v in by.items()}
             entry[f"by_size_iou_{iou}"] = {
                 k: v.as_dict() for k, v in evaluate_by_size(images, height, iou).items()}
+        # IoU 0.5 as well: the pedestrian benchmarks' (KAIST, LLVIP) log-average miss rate is
+        # reported there (``lamr`` in every table; `format_lamr_report`).
+        by = evaluate_by_condition(images, LAMR_IOU, conditions=conditions)
+        entry[f"iou_{LAMR_IOU}"] = {k: v.as_dict() for k, v in by.items()}
         if name in fused and fused[name].method != "late":  # late fusion has no weights
             entry["mean_frame_weights_by_condition"] = mean_weights_by_condition(res)
         report["methods"][name] = entry
@@ -222,11 +231,12 @@ def format_report(report: dict[str, Any], iou: float = 0.6) -> str:
     lines = [f"AP at IoU {iou} (percent), {report['split']} split, {report['frames']} frames"
              + (f", sensors dropped: {report['drops']}" if report["drops"] else ""),
              "method".ljust(width) + "".join(f"{s[:13]:>14s}" for s in subsets)
-             + f"{'recall':>9s}{'EER':>7s}"]
+             + f"{'recall':>9s}{'EER':>7s}{'LAMR':>7s}"]
     for name, entry in methods.items():
         table = entry[f"iou_{iou}"]
         lines.append(name.ljust(width) + "".join(f"{pct(table[s]['ap']):>14s}" for s in subsets)
-                     + f"{pct(table['all']['recall']):>9s}{pct(table['all']['eer']):>7s}")
+                     + f"{pct(table['all']['recall']):>9s}{pct(table['all']['eer']):>7s}"
+                     + f"{pct(table['all'].get('lamr')):>7s}")
     sized = [e.get(f"by_size_iou_{iou}") for e in methods.values()]
     if all(sized):
         bins = list(sized[0])
@@ -235,4 +245,26 @@ def format_report(report: dict[str, Any], iou: float = 0.6) -> str:
         for name, table in zip(methods, sized, strict=True):
             lines.append(name.ljust(width)
                          + "".join(f"{pct(table[b]['ap']):>14s}" for b in bins))
+    return "\n".join(lines)
+
+
+def format_lamr_report(report: dict[str, Any], iou: float = LAMR_IOU) -> str:
+    """A table of the log-average miss rate (percent, lower is better) at ``iou``: one row per
+    method, one column per subset (all, each condition label; the far-people subset left
+    out); empty where the report has no table at that IoU."""
+    methods = {n: e for n, e in report["methods"].items() if f"iou_{iou}" in e}
+    if not methods:
+        return ""
+    subsets = [s for s in next(iter(methods.values()))[f"iou_{iou}"] if not s.endswith("_far")]
+    width = max(len(n) for n in methods) + 2
+
+    def pct(x: float | None) -> str:
+        return "n/a" if x is None or math.isnan(x) else f"{100 * x:.1f}"
+
+    lines = [f"log-average miss rate at IoU {iou} (percent, FPPI 1e-2..1e0; lower is better)",
+             "method".ljust(width) + "".join(f"{s[:13]:>14s}" for s in subsets)]
+    for name, entry in methods.items():
+        table = entry[f"iou_{iou}"]
+        lines.append(name.ljust(width)
+                     + "".join(f"{pct(table[s].get('lamr')):>14s}" for s in subsets))
     return "\n".join(lines)

@@ -27,6 +27,9 @@ it (docs/evaluation.md has the formulas and a worked example):
 - ``precision_at``, ``recall_at``, ``f1_at``: keeping detections scoring >= ``score_threshold``.
 - ``coco_ap`` (AP at IoU 0.50:0.95) and ``coco_ap50`` by pycocotools on the same data, ignored
   people as ``iscrowd`` regions (`coco_average_precision`; only when asked for: it is slow).
+- ``lamr``: the log-average miss rate of pedestrian benchmarks (Caltech, KAIST, LLVIP): the
+  miss rate at 9 false-positives-per-image values evenly spaced in log space from 1e-2 to 1e0,
+  averaged in log space (`log_average_miss_rate`); lower is better.
 
 With no people that count, AP and recall are NaN (undefined, written as null in JSON).
 """
@@ -45,6 +48,7 @@ from numba import njit
 
 __all__ = [
     "INTERPOLATIONS",
+    "LAMR_FPPI",
     "APResult",
     "ImageResult",
     "Matching",
@@ -61,7 +65,9 @@ __all__ = [
     "interpolated_ap",
     "iou_matrix",
     "json_ready",
+    "log_average_miss_rate",
     "match_detections",
+    "miss_rate_at_fppi",
     "precision_recall_curve",
     "summarize",
 ]
@@ -76,6 +82,12 @@ _RECALL_POINTS = {
     "101-point": np.linspace(0.0, 1.00, int(np.round((1.00 - 0.0) / 0.01)) + 1, endpoint=True),
 }
 INTERPOLATIONS = ("all-point", "11-point", "101-point")
+# The Caltech toolbox's reference FPPI points of the log-average miss rate: 10^(-2:0.25:0),
+# nine values; computed as 10^(k/4) so that the ends are exactly 0.01 and 1.
+LAMR_FPPI = tuple(10.0 ** (k / 4.0) for k in range(-8, 1))
+# Miss rates are floored here before the logarithm (the toolbox's), so a perfect point does
+# not make the average log -inf.
+_LAMR_FLOOR = 1e-10
 # pycocotools' Params.iouThrs: 0.50, 0.55, ..., 0.95.
 COCO_IOU_THRESHOLDS = tuple(np.linspace(0.5, 0.95, int(np.round((0.95 - 0.5) / 0.05)) + 1))
 
@@ -134,6 +146,7 @@ class APResult:
     mean_iou_tp: float = math.nan  # mean IoU of the true positives with their person
     coco_ap: float = math.nan
     coco_ap50: float = math.nan
+    lamr: float = math.nan  # log-average miss rate over FPPI 1e-2..1e0 (lower is better)
 
     def __post_init__(self) -> None:
         # One NaN object everywhere: dicts of results then compare equal when their numbers
@@ -386,6 +399,41 @@ def equal_error_rate(precision: np.ndarray, recall: np.ndarray) -> float:
     return float(p[k - 1] + t * (p[k] - p[k - 1]))
 
 
+def miss_rate_at_fppi(outcome: np.ndarray, num_gt: int, num_images: int,
+                      fppi: Sequence[float] = LAMR_FPPI) -> np.ndarray:
+    """(F,) miss rate at each false-positives-per-image value of ``fppi``.
+
+    ``outcome``: (D,) the detections' outcomes (`Matching`: 1 TP, 0 FP, -1 ignored, which are
+    dropped) in decreasing score order. After the k-th counted detection, FPPI(k) = FP(k) /
+    ``num_images`` and recall R(k) = TP(k) / ``num_gt``; the miss rate at a reference f is
+    1 - R at the last point with FPPI(k) <= f, and 1 where even the first false positive is
+    beyond f before any true positive (the curve starts at recall 0, FPPI -inf: the Caltech
+    toolbox's ``bbGt('compRoc')``). NaN throughout without people or images.
+    """
+    f = np.asarray(fppi, np.float64)
+    if num_gt <= 0 or num_images <= 0:
+        return np.full(f.shape, math.nan)
+    out = np.asarray(outcome)
+    out = out[out != IGNORED]
+    tp = np.concatenate(([0.0], np.cumsum(out == TRUE_POSITIVE, dtype=np.float64)))
+    fp = np.concatenate(([-np.inf], np.cumsum(out == FALSE_POSITIVE, dtype=np.float64)))
+    # fp is non-decreasing, so the last point at or below f is found by bisection.
+    last = np.searchsorted(fp / num_images, f, side="right") - 1
+    return 1.0 - tp[last] / num_gt
+
+
+def log_average_miss_rate(outcome: np.ndarray, num_gt: int, num_images: int,
+                          fppi: Sequence[float] = LAMR_FPPI) -> float:
+    """The log-average miss rate: exp(mean(log(max(1e-10, m_i)))) over the miss rates m_i of
+    `miss_rate_at_fppi` at ``fppi`` (by default `LAMR_FPPI`, 1e-2 .. 1e0), the Caltech
+    toolbox's definition that KAIST and LLVIP results report (docs/evaluation.md has a worked
+    example). 1.0 without any detection; NaN without people or images."""
+    miss = miss_rate_at_fppi(outcome, num_gt, num_images, fppi)
+    if np.isnan(miss).any():
+        return math.nan
+    return float(np.exp(np.mean(np.log(np.maximum(_LAMR_FLOOR, miss)))))
+
+
 def _ratio(num: float, den: float) -> float:
     return num / den if den > 0 else math.nan
 
@@ -441,6 +489,7 @@ def summarize(
         num_ignored=int(matching.num_ignored[mask].sum()),
         num_ignored_detections=int((outcome == IGNORED).sum()),
         mean_iou_tp=float(iou[is_tp].mean()) if tp else math.nan,
+        lamr=log_average_miss_rate(outcome, num_gt, int(mask.sum())),
     )
 
 

@@ -4,7 +4,8 @@ Kinds of folder (`detect_kind`):
 
 * ``adafuse``: the project's format (annotations.json with ``modalities`` and ``splits``),
   written by ``adafuse synth`` or ``adafuse convert``: what training reads.
-* ``inoutdoor``, ``rgbd-people``, ``own``: a source folder before conversion; checked by
+* ``inoutdoor``, ``rgbd-people``, ``kaist``, ``llvip``, ``own``: a source folder before
+  conversion; checked by
   running the converter's reading and checking without writing anything (with the default
   conversion settings).
 
@@ -29,7 +30,7 @@ import numpy as np
 from tqdm import tqdm
 
 from adafuse.core.errors import AdafuseError
-from adafuse.data.real import inoutdoor, own_data, rgbd_people
+from adafuse.data.real import inoutdoor, kaist, llvip, own_data, rgbd_people
 from adafuse.data.real.problems import (
     BadInputError,
     ProblemLog,
@@ -37,12 +38,13 @@ from adafuse.data.real.problems import (
     read_any,
     read_color,
     read_depth16,
+    read_grey,
 )
 from adafuse.data.real.writer import Frame
 
 __all__ = ["KINDS", "CheckReport", "check_dataset", "detect_kind", "write_preview"]
 
-KINDS = ("auto", "adafuse", "inoutdoor", "rgbd-people", "own")
+KINDS = ("auto", "adafuse", "inoutdoor", "rgbd-people", "kaist", "llvip", "own")
 REQUIRED_SPLITS = ("train", "val", "test")
 T = TypeVar("T")
 
@@ -163,9 +165,14 @@ def detect_kind(path: Path) -> str:
         return "inoutdoor"
     if (path / "track_annotations").is_dir() and (path / "rgb").is_dir():
         return "rgbd-people"
+    if (path / "images").is_dir() and (path / "annotations").is_dir():
+        return "kaist"
+    if all((path / d).is_dir() for d in ("visible", "infrared", "Annotations")):
+        return "llvip"
     raise AdafuseError(
         f"{path}: not a dataset folder: no annotations.json (adafuse or own data), "
-        "ImageSets/ and Annotations/ (InOutDoor) or rgb/ and track_annotations/ (RGB-D People)")
+        "ImageSets/ and Annotations/ (InOutDoor), rgb/ and track_annotations/ (RGB-D People), "
+        "images/ and annotations/ (KAIST) or visible/, infrared/ and Annotations/ (LLVIP)")
 
 
 def _bar(items: Sequence[T], progress: bool, desc: str) -> Any:
@@ -201,6 +208,10 @@ def check_dataset(path: str | Path, *, kind: str = "auto", decode: bool = True,
         _check_inoutdoor(path, report, problems, decode, progress)
     elif kind == "rgbd-people":
         _check_rgbd_people(path, report, problems, decode, progress)
+    elif kind == "kaist":
+        _check_kaist(path, report, problems, decode, progress)
+    elif kind == "llvip":
+        _check_llvip(path, report, problems, decode, progress)
     else:
         _check_own(path, report, problems, decode, progress)
     report.problems = problems.messages + report.problems
@@ -302,6 +313,63 @@ def _check_rgbd_people(path: Path, report: CheckReport, problems: ProblemLog, de
         tbs = boxes.get(f.name, [])
         report.add_frame(split="unsplit", sequence=f.sequence, people=len(tbs),
                          ignored=sum(not b.visible for b in tbs), modalities=["rgb", "depth"])
+
+
+def _check_kaist(path: Path, report: CheckReport, problems: ProblemLog, decode: bool,
+                 progress: bool) -> None:
+    opts = kaist.KaistOptions()
+    frames = kaist.scan_kaist(path, options=opts, problems=problems)
+    val_videos = kaist.default_val_videos(frames)
+    report.description = ("KAIST source; sets 00-05 train, 06-11 test (every frame), val "
+                          f"videos {', '.join(val_videos) or 'none'}")
+    split_of = {f.name: kaist.kaist_split(f, val_videos) for f in frames}
+    conditions: Counter = Counter()
+    for f in _bar(frames, progress, "check kaist"):
+        try:
+            if decode:
+                loaded = kaist.load_kaist_frame(f, split=split_of[f.name], options=opts,
+                                                problems=problems)
+                _add_loaded(report, loaded)
+            else:
+                objects = kaist.parse_bbgt(f.annotation)
+                w, h = kaist.IMAGE_SIZE  # not decoded: the release's size
+                ignored = sum(not kaist.is_reasonable(o, width=w, height=h,
+                                                      min_height=opts.min_height,
+                                                      border=opts.border) for o in objects)
+                report.add_frame(split=split_of[f.name], sequence=f.sequence,
+                                 people=len(objects), ignored=ignored,
+                                 modalities=["rgb", "thermal"])
+        except BadInputError as exc:
+            problems.report(exc)
+            continue
+        conditions[kaist.kaist_condition(f.set_id)] += 1
+    report.remarks.append("conditions: " + (", ".join(f"{c} {n} frames" for c, n in
+                                                      sorted(conditions.items())) or "none"))
+    _check_required_splits(report, path)
+
+
+def _check_llvip(path: Path, report: CheckReport, problems: ProblemLog, decode: bool,
+                 progress: bool) -> None:
+    opts = llvip.LLVIPOptions()
+    report.description = (f"LLVIP source; the release's train/test, val {opts.val_fraction:g} "
+                          f"of the train blocks of {opts.val_block} (seed {opts.val_seed})")
+    frames = llvip.scan_llvip(path, problems=problems)
+    placement = llvip.llvip_splits(frames, options=opts)
+    for f in _bar(frames, progress, "check llvip"):
+        split, sequence, index = placement[f.name]
+        try:
+            if decode:
+                _add_loaded(report, llvip.load_llvip_frame(
+                    f, split=split, sequence=sequence, index=index, options=opts,
+                    problems=problems))
+            else:
+                _, objects, _ = llvip.parse_voc_xml(f.annotation)
+                report.add_frame(split=split, sequence=sequence, people=len(objects),
+                                 ignored=sum(o.difficult for o in objects),
+                                 modalities=["rgb", "thermal"])
+        except BadInputError as exc:
+            problems.report(exc)
+    _check_required_splits(report, path)
 
 
 def _check_own(path: Path, report: CheckReport, problems: ProblemLog, decode: bool,
@@ -456,9 +524,10 @@ def _check_image(root: Path, ann_path: Path, img: dict[str, Any], listed: dict[s
 def write_preview(path: str | Path, out: str | Path, *, frames: int = 6,
                   thumb_width: int = 320) -> Path:
     """A PNG of ``frames`` frames spread over a project-format dataset: RGB beside jet depth
-    (where there is depth), counted people green, ignored orange. For checking rotations and
+    (where there is depth) and thermal grey (where there is thermal), counted people green,
+    ignored orange. For checking rotations and
     box alignment by eye."""
-    from adafuse.data.encoders import depth_to_jet
+    from adafuse.data.encoders import depth_to_jet, thermal_to_8bit
     from adafuse.data.synth.dataset import load_annotations
 
     root = Path(path)
@@ -482,12 +551,20 @@ def write_preview(path: str | Path, out: str | Path, *, frames: int = 6,
             jet = depth_to_jet(read_depth16(root / img["modalities"]["depth"]))[..., ::-1]
             tiles.append(cv2.resize(np.ascontiguousarray(jet), size,
                                     interpolation=cv2.INTER_NEAREST))
+        if "thermal" in img["modalities"]:
+            # The thermal image as the expert sees it (16-bit raw stretched), beside the RGB.
+            grey = thermal_to_8bit(read_grey(root / img["modalities"]["thermal"]))
+            tiles.append(cv2.cvtColor(cv2.resize(grey, size, interpolation=cv2.INTER_AREA),
+                                      cv2.COLOR_GRAY2BGR))
         for tile in tiles:
             for a in by_image[img["id"]]:
                 x, y, w, h = (v * scale for v in a["bbox"])
                 color = (0, 150, 255) if a.get("ignore") else (60, 220, 60)  # BGR
                 cv2.rectangle(tile, (int(x), int(y)), (int(x + w) - 1, int(y + h) - 1), color, 1)
-            cv2.putText(tile, f"{img.get('sequence')}#{img.get('frame_index')}", (4, 14),
+            label = str(img.get("conditions", {}).get("label", "unknown"))
+            caption = f"{img.get('sequence')}#{img.get('frame_index')}" + (
+                f" {label}" if label != "unknown" else "")
+            cv2.putText(tile, caption, (4, 14),
                         cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1, cv2.LINE_AA)
         rows.append(np.concatenate(tiles, axis=1))
     width = max(r.shape[1] for r in rows)

@@ -26,6 +26,7 @@ __all__ = [
     "read_color",
     "read_depth16",
     "read_any",
+    "read_grey",
 ]
 
 _PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
@@ -133,6 +134,19 @@ def read_depth16(path: str | Path) -> np.ndarray:
     img = read_any(path)
     if img.dtype != np.uint16 or img.ndim != 2:
         raise bad(path, f"expected a single-channel 16-bit depth image, got {_describe(img)}")
+    return img
+
+
+def read_grey(path: str | Path) -> np.ndarray:
+    """(H, W) uint8 or uint16: a single-channel image as stored, or the grey level of a
+    3-channel one (thermal cameras' JPEGs store their grey image in three channels; OpenCV's
+    luma weights give it back whatever small differences JPEG's chroma left between them).
+    Raises BadInputError for a missing, empty, truncated or undecodable file or another type."""
+    img = read_any(path)
+    if img.ndim == 3 and img.shape[2] in (3, 4) and img.dtype == np.uint8:
+        return cv2.cvtColor(np.ascontiguousarray(img[..., :3]), cv2.COLOR_BGR2GRAY)
+    if img.ndim != 2 or img.dtype not in (np.uint8, np.uint16):
+        raise bad(path, f"expected an 8- or 16-bit grey image, got {_describe(img)}")
     return img
 
 

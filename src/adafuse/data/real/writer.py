@@ -22,7 +22,7 @@ import shutil
 import sys
 import tempfile
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
@@ -43,6 +43,7 @@ __all__ = [
     "Frame",
     "Person",
     "check_output",
+    "check_splits",
     "write_frames",
 ]
 
@@ -89,6 +90,8 @@ class Frame:
             as they are to be stored. All of one frame the same H, W.
         people: the annotated people.
         extra: further fields for the image record (e.g. ``camera``).
+        condition: the frame's condition label (``conditions.label``; e.g. KAIST's ``day``
+            or ``night``), ``unknown`` where the source has none.
     """
 
     source_id: str
@@ -99,6 +102,7 @@ class Frame:
     images: dict[str, np.ndarray]
     people: list[Person]
     extra: dict[str, Any] = field(default_factory=dict)
+    condition: str = UNKNOWN_CONDITION
 
 
 @dataclass
@@ -234,7 +238,7 @@ class DatasetWriter:
             "width": int(width), "height": int(height), "sequence": frame.sequence,
             "frame_index": int(frame.frame_index), "timestamp": frame.timestamp,
             "split": frame.split, "modalities": rel_paths,
-            "conditions": {"label": UNKNOWN_CONDITION}, "source_id": frame.source_id,
+            "conditions": {"label": frame.condition}, "source_id": frame.source_id,
             **frame.extra,
         }
         self.images.append(record)
@@ -290,7 +294,9 @@ class DatasetWriter:
             "intrinsics": intrinsics,
             "splits": splits,
             "split_protocol": split_protocol,
-            "condition_labels": [UNKNOWN_CONDITION],
+            # The labels in order of first appearance (["unknown"] where the source has none).
+            "condition_labels": list(dict.fromkeys(
+                img["conditions"]["label"] for img in self.images)),
             "ignore_policy": ignore_policy,
             "images": self.images,
             "annotations": self.annotations,
@@ -312,6 +318,16 @@ class DatasetWriter:
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
         return self.summary
+
+
+def check_splits(split_of: Mapping[str, int], where: Path) -> None:
+    """AdafuseError naming the first of train, val, test without frames (``split_of``:
+    split -> frames)."""
+    for split in ("train", "val", "test"):
+        if not split_of.get(split):
+            raise AdafuseError(f"{where}: no frames in split {split!r} (train-expert trains on "
+                               "train, validates on val, tests on test); check the sets found "
+                               "and the split options")
 
 
 T = TypeVar("T")
