@@ -21,7 +21,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "problems found, 2: the folder cannot be checked.",
         formatter_class=HelpFormatter,
     )
-    p.add_argument("dir", metavar="DIR", help="the dataset folder")
+    p.add_argument("dir", metavar="DIR",
+                   help="the dataset folder, or a bag (.bag, .db3, .mcap, ROS 2 bag folder)")
     p.add_argument("--kind", default="auto", choices=list(KINDS),
                    help="what DIR holds (auto: recognise it from its files)")
     p.add_argument("--quick", action="store_true",
@@ -32,13 +33,25 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="also write a few frames with their boxes to this PNG (adafuse-format "
                    "datasets): to check rotation and box alignment by eye")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--rgb-topic", default=None, metavar="TOPIC",
+                   help="a bag's colour topic (default: the only one)")
+    p.add_argument("--depth-topic", default=None, metavar="TOPIC",
+                   help="a bag's depth topic (default: the only one)")
+    p.add_argument("--pair-tolerance", type=float, default=1 / 60, metavar="S",
+                   help="a bag's pairing tolerance, seconds")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from adafuse.core.errors import AdafuseError
     from adafuse.data.real.check import check_dataset, write_preview
+    from adafuse.data.real.rosbag import check_bag, is_bag
 
+    if is_bag(args.dir):  # a robot recording: topics, rates, pairing (docs/deployment.md)
+        bag_report = check_bag(args.dir, rgb_topic=args.rgb_topic, depth_topic=args.depth_topic,
+                               tolerance_s=args.pair_tolerance, progress=not args.quiet)
+        print(bag_report.format(max_problems=args.max_problems))
+        return 0 if bag_report.ok else 1
     report = check_dataset(args.dir, kind=args.kind, decode=not args.quick,
                            progress=not args.quiet)
     print(report.format(max_problems=args.max_problems))

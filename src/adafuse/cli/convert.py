@@ -144,11 +144,56 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                      "holds the first image's file)")
     own.set_defaults(func=run)
 
+    bag = kinds.add_parser(
+        "bag", formatter_class=HelpFormatter,
+        help="a robot recording (ROS 1 .bag, ROS 2 bag folder, .db3 or .mcap) into the "
+        "own-data layout, ready for annotation",
+        description="Write a bag's colour and depth frames, paired by header stamp, into the "
+        "own-data layout (rgb/<seq>/, depth/<seq>/ in millimetres, annotations.json with the "
+        "frames and their bag stamps but no boxes yet, splits.json): label people with any "
+        "COCO tool, then adafuse convert own. Frames without both sensors are left out. "
+        "Written to a hidden folder beside DST and renamed at the end.")
+    bag.add_argument("src", metavar="RECORDING", help="the bag")
+    bag.add_argument("dst", metavar="DST", help="output folder (must be empty or absent)")
+    bag.add_argument("--rgb-topic", default=None, metavar="TOPIC",
+                     help="colour image topic (default: the only one)")
+    bag.add_argument("--depth-topic", default=None, metavar="TOPIC",
+                     help="depth image topic (default: the only one)")
+    bag.add_argument("--every", type=positive_int, default=1, metavar="N",
+                     help="write every N-th frame")
+    bag.add_argument("--pair-tolerance", type=positive_float, default=1 / 60, metavar="S",
+                     help="largest |depth stamp - colour stamp| of a pair, seconds")
+    bag.add_argument("--rgb-info-topic", default=None, metavar="TOPIC",
+                     help="colour camera_info; with --depth-info-topic depth is reprojected "
+                     "into the colour camera")
+    bag.add_argument("--depth-info-topic", default=None, metavar="TOPIC",
+                     help="depth camera_info (see --rgb-info-topic)")
+    bag.add_argument("--sequence", default=None,
+                     help="sequence name of the frames (default: the bag's name)")
+    bag.add_argument("--split", default="train", help="the split splits.json gives them")
+    bag.add_argument("--overwrite", action="store_true",
+                     help="replace DST if it holds a dataset converted before")
+    bag.add_argument("--quiet", action="store_true", help="no progress bar")
+    bag.set_defaults(func=_run_bag)
+
 
 def _warn(message: str) -> None:
     from tqdm import tqdm
 
     tqdm.write(f"adafuse convert: warning: {message}", file=sys.stderr)
+
+
+def _run_bag(args: argparse.Namespace) -> int:
+    from adafuse.data.real.rosbag import convert_bag
+
+    summary = convert_bag(args.src, args.dst, rgb_topic=args.rgb_topic,
+                          depth_topic=args.depth_topic, tolerance_s=args.pair_tolerance,
+                          rgb_info_topic=args.rgb_info_topic,
+                          depth_info_topic=args.depth_info_topic, every=args.every,
+                          sequence=args.sequence, split=args.split, overwrite=args.overwrite,
+                          progress=not args.quiet, warn=_warn)
+    print(summary.format())
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:

@@ -27,11 +27,35 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--model", required=True, metavar="NAME_OR_PATH",
                    help="shipped model name or model / run folder")
     p.add_argument("--input", required=True, metavar="DIR",
-                   help="dataset folder (with annotations.json) or folder with rgb/ and depth/")
+                   help="dataset folder (with annotations.json), folder with rgb/ and depth/, "
+                   "or a bag (.bag, .db3, .mcap, ROS 2 bag folder)")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="output folder (default: detections/<input name>-<model name>); never "
                    "overwritten without --overwrite")
     p.add_argument("--split", default="test", help="dataset split (dataset inputs only)")
+    bag = p.add_argument_group(
+        "robot recordings", "--input may be a ROS 1 .bag, a ROS 2 bag folder or its .db3 / "
+        ".mcap file: colour and depth messages paired by header stamp (docs/deployment.md, "
+        "'From a robot recording')")
+    bag.add_argument("--rgb-topic", default=None, metavar="TOPIC",
+                     help="colour image topic (default: the only one, else an error listing "
+                     "the bag's image topics)")
+    bag.add_argument("--depth-topic", default=None, metavar="TOPIC",
+                     help="depth image topic (16UC1 mm, 32FC1 m, compressedDepth; default: "
+                     "the only one)")
+    bag.add_argument("--pair-tolerance", type=positive_float, default=1 / 60, metavar="S",
+                     help="largest |depth stamp - colour stamp| of a pair, seconds")
+    bag.add_argument("--rgb-info-topic", default=None, metavar="TOPIC",
+                     help="colour camera_info; with --depth-info-topic, depth is reprojected "
+                     "into the colour camera")
+    bag.add_argument("--depth-info-topic", default=None, metavar="TOPIC",
+                     help="depth camera_info (see --rgb-info-topic)")
+    bag.add_argument("--out-bag", default=None, metavar="DIR",
+                     help="also write the detections and gate weights as a ROS 2 bag folder "
+                     "(vision_msgs/Detection2DArray on /adafuse/detections, stamped as the "
+                     "input)")
+    bag.add_argument("--out-bag-storage", choices=("mcap", "sqlite3"), default="mcap",
+                     help="storage of --out-bag")
     p.add_argument("--overwrite", action="store_true",
                    help="replace an existing --out that holds an earlier detect output")
     p.add_argument("--resume", action="store_true",
@@ -67,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
 
     import torch
 
+    from adafuse.core.errors import AdafuseError
     from adafuse.deploy.detector import Detector
     from adafuse.deploy.run import Terminated, detect_to_folder
     from adafuse.deploy.sources import open_source
@@ -76,7 +101,31 @@ def run(args: argparse.Namespace) -> int:
     detector = Detector.load(args.model, device=args.device,
                              score_threshold=args.score_threshold, fast=not args.reference,
                              color_order="bgr")
-    source = open_source(args.input, args.split)
+    from adafuse.data.real.rosbag import is_bag
+
+    recording = None
+    if args.out_bag and Path(args.out_bag).exists():
+        raise AdafuseError(f"{args.out_bag}: exists; the output bag is never overwritten")
+    if is_bag(args.input):
+        from adafuse.deploy.bags import open_bag_source
+
+        source, recording = open_bag_source(
+            args.input, rgb_topic=args.rgb_topic, depth_topic=args.depth_topic,
+            tolerance_s=args.pair_tolerance, rgb_info_topic=args.rgb_info_topic,
+            depth_info_topic=args.depth_info_topic, progress=not args.quiet,
+            warn=lambda m: print(f"warning: {m}", file=sys.stderr))
+        p = recording.pairing
+        print(f"{source.root}: {len(source)} frames from "
+              + ", ".join(f"{s} {t}" for s, t in recording.topics.items() if t)
+              + f"; {p.paired} paired within {args.pair_tolerance * 1e3:.1f} ms, "
+              f"{p.only(0)} rgb-only, {p.only(1)} depth-only")
+        for note in recording.notes:
+            print(f"note: {note}")
+    elif args.out_bag or args.rgb_topic or args.depth_topic:
+        raise AdafuseError(f"{args.input}: --rgb-topic, --depth-topic and --out-bag need a "
+                           "bag --input (.bag, .db3, .mcap or a ROS 2 bag folder)")
+    else:
+        source = open_source(args.input, args.split)
     out = Path(args.out) if args.out else (
         Path("detections") / f"{Path(args.input).resolve().name}-{detector.name}")
     missing = [s for s in detector.sensors if s not in source.sensors]
@@ -99,6 +148,15 @@ def run(args: argparse.Namespace) -> int:
         print(f"adafuse detect: {what}; {out}/results.json and frames.json hold the frames "
               "done; rerun with --resume to continue", file=sys.stderr)
         return 143 if isinstance(exc, Terminated) else 130
+    finally:
+        if recording is not None:
+            recording.bag.close()
+    if args.out_bag:
+        from adafuse.deploy.bags import write_detections_bag
+
+        n = write_detections_bag(args.out_bag, detect_out=out, storage=args.out_bag_storage)
+        print(f"wrote {args.out_bag}: {n} frames of detections and gate weights "
+              f"({args.out_bag_storage})")
     stages = "  ".join(f"{k} {1000 * v:.1f}" for k, v in summary.mean_timings.items())
     resumed = f" ({summary.resumed_from} done before)" if summary.resumed_from else ""
     print(f"{summary.frames} frames{resumed}, {summary.detections} detections, "

@@ -635,6 +635,7 @@ def _run_frames(writer: _Writer, *, start: int, progress: bool,
                 "frame_gate_weights": result.frame_gate_weights,
                 "detections": len(result),
                 "timings_ms": {k: round(1000 * v, 2) for k, v in result.timings.items()}}
+            record.update(frame.extra)
             if read.missing:
                 record["missing_sensors"] = read.missing
             if read.problems:

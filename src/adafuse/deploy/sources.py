@@ -148,6 +148,7 @@ class FolderFrame:
         size: (H, W) the input says the frame has (a dataset's ``height`` and ``width``);
             None where it does not say.
         absent: sensor -> why this frame has no file for a sensor the input has.
+        extra: further fields for the frame's ``frames.json`` record (a bag's stamps).
     """
 
     image_id: int
@@ -157,6 +158,7 @@ class FolderFrame:
     previous_image_id: int | None = None
     size: tuple[int, int] | None = None
     absent: dict[str, str] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
 
     def read_sensors(self, *, sensors: Sequence[str] = SENSORS,
                      size: tuple[int, int] | None = None) -> SensorFrame:
@@ -214,7 +216,7 @@ class FrameSource:
     """The frames of an input, in processing order.
 
     Attributes:
-        kind: ``"dataset"`` or ``"folder"``.
+        kind: ``"dataset"``, ``"folder"`` or ``"bag"`` (`adafuse.deploy.bags`).
         root: the input folder; split: the dataset split (None for a plain folder).
         frames: the frames.
         sensors: the sensors the input has at all.
