@@ -67,8 +67,8 @@ def test_pixel_means_per_three_channel_group():
 
 
 def test_unknown_modality_lists_the_valid_ones():
-    with pytest.raises(AdafuseError, match="thermal.*rgb, depth, flow, rgb\\+depth"):
-        get_modality("thermal")
+    with pytest.raises(AdafuseError, match="lidar.*rgb, depth, flow, rgb\\+depth"):
+        get_modality("lidar")  # thermal is registered (issue 19)
 
 
 def test_adding_a_modality_is_one_function_and_one_entry(tiny_data, monkeypatch):
