@@ -3,8 +3,8 @@ for tests/test_rosbag.py: a few synthetic RGB-D frames of one person standing be
 
 Frame k's colour stamp is ``T0 + k * PERIOD + jitter``, its depth stamp the colour stamp plus an
 offset of a few milliseconds (`RGB_JITTER_NS`, `DEPTH_OFFSET_NS`), and the recorder logs frame
-k's messages at ``T0 + k * PERIOD`` plus 2 ms (colour) or 4 ms (depth), whatever their stamps. Depth message `DROPPED` is left out, so
-that frame has no depth partner.
+k's messages at ``T0 + k * PERIOD`` plus 2 ms (colour) or 4 ms (depth), whatever their stamps.
+Depth message `DROPPED` is left out, so that frame has no depth partner.
 """
 
 from __future__ import annotations

@@ -7,25 +7,10 @@ from __future__ import annotations
 import json
 import re
 import shutil
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
-from rosbag_fixtures import (
-    DEPTH_OFFSET_NS,
-    DEPTH_TOPIC,
-    DROPPED,
-    RGB_TOPIC,
-    T0,
-    compressed_depth_16,
-    compressed_depth_32,
-    compressed_msg,
-    image_msg,
-    scene,
-    typestore,
-    write_recording,
-)
 
 from adafuse.cli import main as cli_main
 from adafuse.core.errors import AdafuseError
@@ -40,6 +25,20 @@ from adafuse.data.real.rosbag import (
     decode_depth,
     open_recording,
     pair_stamps,
+)
+from rosbag_fixtures import (
+    DEPTH_OFFSET_NS,
+    DEPTH_TOPIC,
+    DROPPED,
+    RGB_TOPIC,
+    T0,
+    compressed_depth_16,
+    compressed_depth_32,
+    compressed_msg,
+    image_msg,
+    scene,
+    typestore,
+    write_recording,
 )
 
 STORAGES = {"ros1": "rec.bag", "sqlite3": "rec-db3", "mcap": "rec-mcap"}

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from .common import HelpFormatter, positive_int
+from .common import HelpFormatter, add_bag_options, positive_int
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -33,12 +33,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="also write a few frames with their boxes to this PNG (adafuse-format "
                    "datasets): to check rotation and box alignment by eye")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--rgb-topic", default=None, metavar="TOPIC",
-                   help="a bag's colour topic (default: the only one)")
-    p.add_argument("--depth-topic", default=None, metavar="TOPIC",
-                   help="a bag's depth topic (default: the only one)")
-    p.add_argument("--pair-tolerance", type=float, default=1 / 60, metavar="S",
-                   help="a bag's pairing tolerance, seconds")
+    add_bag_options(p, info=False)
     p.set_defaults(func=run)
 
 

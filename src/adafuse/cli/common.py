@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 
-__all__ = ["HelpFormatter", "add_run_options", "non_negative_int", "positive_float",
-           "positive_int"]
+__all__ = ["HelpFormatter", "add_bag_options", "add_run_options", "non_negative_int",
+           "positive_float", "positive_int"]
 
 
 def positive_float(text: str) -> float:
@@ -70,3 +70,23 @@ def add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-test-eval", action="store_true",
                    help="skip the test-split evaluation at the end")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def add_bag_options(p: argparse.ArgumentParser | argparse._ArgumentGroup, *,
+                    info: bool = True) -> None:
+    """The options that read a robot recording (a ROS bag): its colour and depth topics, the
+    pairing tolerance and (``info``) the camera_info topics that reproject depth."""
+    p.add_argument("--rgb-topic", default=None, metavar="TOPIC",
+                   help="colour image topic (default: the only one, else an error listing the "
+                   "bag's image topics)")
+    p.add_argument("--depth-topic", default=None, metavar="TOPIC",
+                   help="depth image topic (16UC1 mm, 32FC1 m, compressedDepth; default: the "
+                   "only one)")
+    p.add_argument("--pair-tolerance", type=positive_float, default=1 / 60, metavar="S",
+                   help="largest |depth stamp - colour stamp| of a pair, seconds")
+    if info:
+        p.add_argument("--rgb-info-topic", default=None, metavar="TOPIC",
+                       help="colour camera_info; with --depth-info-topic, depth is "
+                       "reprojected into the colour camera")
+        p.add_argument("--depth-info-topic", default=None, metavar="TOPIC",
+                       help="depth camera_info (see --rgb-info-topic)")

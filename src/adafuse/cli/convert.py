@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .common import HelpFormatter, non_negative_int, positive_float, positive_int
+from .common import HelpFormatter, add_bag_options, non_negative_int, positive_float, positive_int
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -155,19 +155,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "Written to a hidden folder beside DST and renamed at the end.")
     bag.add_argument("src", metavar="RECORDING", help="the bag")
     bag.add_argument("dst", metavar="DST", help="output folder (must be empty or absent)")
-    bag.add_argument("--rgb-topic", default=None, metavar="TOPIC",
-                     help="colour image topic (default: the only one)")
-    bag.add_argument("--depth-topic", default=None, metavar="TOPIC",
-                     help="depth image topic (default: the only one)")
+    add_bag_options(bag)
     bag.add_argument("--every", type=positive_int, default=1, metavar="N",
                      help="write every N-th frame")
-    bag.add_argument("--pair-tolerance", type=positive_float, default=1 / 60, metavar="S",
-                     help="largest |depth stamp - colour stamp| of a pair, seconds")
-    bag.add_argument("--rgb-info-topic", default=None, metavar="TOPIC",
-                     help="colour camera_info; with --depth-info-topic depth is reprojected "
-                     "into the colour camera")
-    bag.add_argument("--depth-info-topic", default=None, metavar="TOPIC",
-                     help="depth camera_info (see --rgb-info-topic)")
     bag.add_argument("--sequence", default=None,
                      help="sequence name of the frames (default: the bag's name)")
     bag.add_argument("--split", default="train", help="the split splits.json gives them")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from .common import HelpFormatter, positive_float, positive_int
+from .common import HelpFormatter, add_bag_options, positive_float, positive_int
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -37,19 +37,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "robot recordings", "--input may be a ROS 1 .bag, a ROS 2 bag folder or its .db3 / "
         ".mcap file: colour and depth messages paired by header stamp (docs/deployment.md, "
         "'From a robot recording')")
-    bag.add_argument("--rgb-topic", default=None, metavar="TOPIC",
-                     help="colour image topic (default: the only one, else an error listing "
-                     "the bag's image topics)")
-    bag.add_argument("--depth-topic", default=None, metavar="TOPIC",
-                     help="depth image topic (16UC1 mm, 32FC1 m, compressedDepth; default: "
-                     "the only one)")
-    bag.add_argument("--pair-tolerance", type=positive_float, default=1 / 60, metavar="S",
-                     help="largest |depth stamp - colour stamp| of a pair, seconds")
-    bag.add_argument("--rgb-info-topic", default=None, metavar="TOPIC",
-                     help="colour camera_info; with --depth-info-topic, depth is reprojected "
-                     "into the colour camera")
-    bag.add_argument("--depth-info-topic", default=None, metavar="TOPIC",
-                     help="depth camera_info (see --rgb-info-topic)")
+    add_bag_options(bag)
     bag.add_argument("--out-bag", default=None, metavar="DIR",
                      help="also write the detections and gate weights as a ROS 2 bag folder "
                      "(vision_msgs/Detection2DArray on /adafuse/detections, stamped as the "
