@@ -139,19 +139,15 @@ def test_compressed_colour_decodes_and_a_garbled_one_is_a_problem_naming_the_mes
         decode_color(broken, where="bag.mcap: /cam message 2")
 
 
-def test_several_encodings_in_a_ros1_bag(tmp_path):
-    rec_info = write_recording(tmp_path / "c.bag", storage="ros1", color_encoding="bgra8",
-                               depth_encoding="32FC1")
+@pytest.mark.parametrize(("name", "storage", "color", "depth", "k"), [
+    ("c.bag", "ros1", "bgra8", "32FC1", 1), ("z", "sqlite3", "png", "compressedDepth", 2)])
+def test_other_encodings_in_a_bag(tmp_path, name, storage, color, depth, k):
+    rec_info = write_recording(tmp_path / name, storage=storage, color_encoding=color,
+                               depth_encoding=depth)
     with open_recording(rec_info.path, progress=False) as rec:
-        images, _ = rec.read(rec.frames[1])
-        bgr, depth = rec_info.frames[1]
-        assert np.array_equal(images["rgb"], bgr) and np.array_equal(images["depth"], depth)
-    rec_info = write_recording(tmp_path / "z", storage="sqlite3", color_encoding="png",
-                               depth_encoding="compressedDepth")
-    with open_recording(rec_info.path, progress=False) as rec:
-        images, _ = rec.read(rec.frames[2])
-        bgr, depth = rec_info.frames[2]
-        assert np.array_equal(images["rgb"], bgr) and np.array_equal(images["depth"], depth)
+        images, _ = rec.read(rec.frames[k])
+    assert np.array_equal(images["rgb"], rec_info.frames[k][0])
+    assert np.array_equal(images["depth"], rec_info.frames[k][1])
 
 
 def test_depth_reprojection_between_two_cameras():
