@@ -154,15 +154,23 @@ def encode_flow_frame(ctx: FrameContext) -> np.ndarray:
     )
 
 
+def _stack(ctx: FrameContext, first: tuple[str, Encoder], second: tuple[str, Encoder]
+           ) -> np.ndarray:
+    """Two encoders' (H, W, 3) images of registered sensors (source name, encoder)
+    concatenated along the channels; AdafuseError naming both files if they differ in size."""
+    (name_a, encode_a), (name_b, encode_b) = first, second
+    a, b = encode_a(ctx), encode_b(ctx)
+    if a.shape != b.shape:
+        raise AdafuseError(
+            f"{ctx.path(name_a)} and {ctx.path(name_b)} differ in size: {a.shape[:2]} vs "
+            f"{b.shape[:2]}"
+        )
+    return np.concatenate((a, b), axis=2)
+
+
 def encode_rgb_depth(ctx: FrameContext) -> np.ndarray:
     """(H, W, 6) uint8: RGB as BGR (channels 0-2), then jet depth as BGR (channels 3-5)."""
-    rgb, depth = encode_rgb(ctx), encode_depth(ctx)
-    if rgb.shape != depth.shape:
-        raise AdafuseError(
-            f"{ctx.path('rgb')} and {ctx.path('depth')} differ in size: {rgb.shape[:2]} vs "
-            f"{depth.shape[:2]}"
-        )
-    return np.concatenate((rgb, depth), axis=2)
+    return _stack(ctx, ("rgb", encode_rgb), ("depth", encode_depth))
 
 
 def encode_rgb_depth_flow(ctx: FrameContext) -> np.ndarray:
@@ -192,13 +200,7 @@ def encode_thermal(ctx: FrameContext) -> np.ndarray:
 
 def encode_rgb_thermal(ctx: FrameContext) -> np.ndarray:
     """(H, W, 6) uint8: RGB as BGR (channels 0-2), then thermal grey (channels 3-5)."""
-    rgb, thermal = encode_rgb(ctx), encode_thermal(ctx)
-    if rgb.shape != thermal.shape:
-        raise AdafuseError(
-            f"{ctx.path('rgb')} and {ctx.path('thermal')} differ in size: {rgb.shape[:2]} vs "
-            f"{thermal.shape[:2]}"
-        )
-    return np.concatenate((rgb, thermal), axis=2)
+    return _stack(ctx, ("rgb", encode_rgb), ("thermal", encode_thermal))
 
 
 MODALITIES: dict[str, Modality] = {

@@ -40,7 +40,6 @@ Conversion:
 
 from __future__ import annotations
 
-import math
 import re
 from collections import Counter
 from dataclasses import asdict, dataclass
@@ -48,7 +47,7 @@ from pathlib import Path
 
 from adafuse.core.errors import AdafuseError
 from adafuse.data.real.geometry import Box, clip_box
-from adafuse.data.real.problems import ProblemLog, bad, read_color, read_grey
+from adafuse.data.real.problems import ProblemLog, bad, finite_number, read_color, read_grey
 from adafuse.data.real.writer import (
     ConversionSummary,
     DatasetWriter,
@@ -56,7 +55,7 @@ from adafuse.data.real.writer import (
     Person,
     check_output,
     check_splits,
-    write_frames,
+    convert_frames,
 )
 
 __all__ = [
@@ -156,16 +155,6 @@ def kaist_condition(set_id: int) -> str:
     return "day" if set_id in DAY_SETS else "night"
 
 
-def _number(token: str, what: str, path: Path, line: int) -> float:
-    try:
-        value = float(token)
-    except ValueError:
-        raise bad(path, f"{what} is not a number: {token!r}", line) from None
-    if not math.isfinite(value):
-        raise bad(path, f"{what} is not finite: {token!r}", line)
-    return value
-
-
 def parse_bbgt(path: str | Path) -> list[KaistObject]:
     """Read one bbGt version 3 annotation file (module docstring).
 
@@ -203,21 +192,21 @@ def parse_bbgt(path: str | Path) -> list[KaistObject]:
         if label not in LABELS:
             raise bad(path, f"unknown label {label!r}; expected one of {', '.join(LABELS)}",
                       lineno)
-        x, y, w, h = (_number(t, name, path, lineno)
+        x, y, w, h = (finite_number(t, name, path, lineno)
                       for t, name in zip(tokens[1:5], ("x", "y", "w", "h"), strict=True))
         if w <= 0 or h <= 0:
             kind = "negative" if min(w, h) < 0 else "zero"
             raise bad(path, f"box has {kind} size (w {w:g}, h {h:g})", lineno)
-        occ = _number(tokens[5], "occlusion", path, lineno)
+        occ = finite_number(tokens[5], "occlusion", path, lineno)
         if occ not in (0.0, 1.0, 2.0):
             raise bad(path, f"occlusion must be 0 (none), 1 (partial) or 2 (heavy), got "
                       f"{tokens[5]!r}", lineno)
         for t, name in zip(tokens[6:10], ("vx", "vy", "vw", "vh"), strict=True):
-            _number(t, name, path, lineno)
-        ign = _number(tokens[10], "ignore flag", path, lineno)
+            finite_number(t, name, path, lineno)
+        ign = finite_number(tokens[10], "ignore flag", path, lineno)
         if ign not in (0.0, 1.0):
             raise bad(path, f"ignore flag must be 0 or 1, got {tokens[10]!r}", lineno)
-        _number(tokens[11], "angle", path, lineno)
+        finite_number(tokens[11], "angle", path, lineno)
         objects.append(KaistObject(label=label, box=(x, y, x + w, y + h), occlusion=int(occ),
                                    ignore_flag=ign == 1.0, line=lineno))
     return objects
@@ -391,33 +380,25 @@ def convert_kaist(src: str | Path, dst: str | Path, *, options: KaistOptions, ov
                           "val_videos": list(val_videos)}}
     modalities = {"rgb": "png, 8-bit RGB (the visible camera)",
                   "thermal": "png, 8-bit grey LWIR as released (16-bit raw where given)"}
-    written: Counter = Counter()
-
-    def load(f: KaistFrame) -> Frame:
-        frame = load_kaist_frame(f, split=split_of[f.name], options=options, problems=problems)
-        written[frame.split] += 1
-        return frame
-
+    o = options
     with DatasetWriter(out=dst, overwrite=overwrite, modalities=modalities, config=config,
                        sources=(src,)) as writer:
-        write_frames(items=frames, writer=writer, problems=problems, progress=progress,
-                     desc="kaist", load=load)
-        check_splits(written, src)  # --skip-bad may have emptied one
-        o = options
-        summary = writer.finish(
-            description="KAIST Multispectral Pedestrian (Hwang et al. 2015), converted by "
-                        "adafuse" + (f"; annotations from {o.annotations}" if o.annotations
-                                     else ""),
-            info={"source": str(src.resolve()), "capture_fps": 20,
-                  "frame_steps": {s: (o.test_every if s[3:5] >= "06" else o.train_every)
-                                  for s in sorted({f.sequence for f in frames})}},
-            ignore_policy=f"reasonable: person, height >= {o.min_height:g} px, occlusion none "
-                          f"or partial, ignore flag 0, at least {o.border:g} px inside the "
-                          "image; people, person?, cyclist and every other person ignored",
-            split_protocol=f"sets 00-05 train, 06-11 test (every {o.test_every}: frames n with "
-                           f"(n + 1) % {o.test_every} == 0); val videos "
-                           f"{', '.join(val_videos) or 'none'}")
-    summary.skipped = problems.count
-    summary.notes.update(problems.notes)
-    return summary
+        return convert_frames(
+            items=frames, writer=writer, problems=problems, progress=progress, desc="kaist",
+            where=src, load=lambda f: load_kaist_frame(f, split=split_of[f.name], options=o,
+                                                       problems=problems),
+            finish=dict(
+                description="KAIST Multispectral Pedestrian (Hwang et al. 2015), converted by "
+                            "adafuse" + (f"; annotations from {o.annotations}"
+                                         if o.annotations else ""),
+                info={"source": str(src.resolve()), "capture_fps": 20,
+                      "frame_steps": {s: (o.test_every if s[3:5] >= "06" else o.train_every)
+                                      for s in sorted({f.sequence for f in frames})}},
+                ignore_policy=f"reasonable: person, height >= {o.min_height:g} px, occlusion "
+                              f"none or partial, ignore flag 0, at least {o.border:g} px inside "
+                              "the image; people, person?, cyclist and every other person "
+                              "ignored",
+                split_protocol=f"sets 00-05 train, 06-11 test (every {o.test_every}: frames n "
+                               f"with (n + 1) % {o.test_every} == 0); val videos "
+                               f"{', '.join(val_videos) or 'none'}"))
 

@@ -51,7 +51,7 @@ from adafuse.data.real.writer import (
     Person,
     check_output,
     check_splits,
-    write_frames,
+    convert_frames,
 )
 
 __all__ = [
@@ -285,27 +285,21 @@ def convert_llvip(src: str | Path, dst: str | Path, *, options: LLVIPOptions, ov
               "options": {**asdict(o), "size": None if o.size is None else list(o.size)}}
     modalities = {"rgb": "png, 8-bit RGB (the visible camera)",
                   "thermal": "png, 8-bit grey LWIR as released"}
-    written: Counter = Counter()
-
     def load(f: LLVIPFrame) -> Frame:
         split, sequence, index = placement[f.name]
-        frame = load_llvip_frame(f, split=split, sequence=sequence, index=index, options=o,
-                                 problems=problems)
-        written[split] += 1
-        return frame
+        return load_llvip_frame(f, split=split, sequence=sequence, index=index, options=o,
+                                problems=problems)
 
     with DatasetWriter(out=dst, overwrite=overwrite, modalities=modalities, config=config,
                        sources=(src,)) as writer:
-        write_frames(items=frames, writer=writer, problems=problems, progress=progress,
-                     desc="llvip", load=load)
-        check_splits(written, src)  # --skip-bad may have emptied one
-        summary = writer.finish(
-            description="LLVIP visible-infrared pairs (Jia et al. 2021), converted by adafuse",
-            info={"source": str(src.resolve())},
-            ignore_policy="objects marked difficult are ignored; every other person counts",
-            split_protocol=f"the release's train and test; val: {o.val_fraction:g} of the "
-                           f"train blocks of {o.val_block} consecutive names, drawn with "
-                           f"seed {o.val_seed}")
-    summary.skipped = problems.count
-    summary.notes.update(problems.notes)
-    return summary
+        return convert_frames(
+            items=frames, load=load, writer=writer, problems=problems, progress=progress,
+            desc="llvip", where=src, finish=dict(
+                description="LLVIP visible-infrared pairs (Jia et al. 2021), converted by "
+                            "adafuse",
+                info={"source": str(src.resolve())},
+                ignore_policy="objects marked difficult are ignored; every other person "
+                              "counts",
+                split_protocol=f"the release's train and test; val: {o.val_fraction:g} of the "
+                               f"train blocks of {o.val_block} consecutive names, drawn with "
+                               f"seed {o.val_seed}"))

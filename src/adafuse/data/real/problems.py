@@ -9,6 +9,7 @@ raise it (the default) or record it, warn and let the caller skip the bad item (
 from __future__ import annotations
 
 import contextlib
+import math
 from collections import Counter
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -22,6 +23,7 @@ __all__ = [
     "BadInputError",
     "ProblemLog",
     "bad",
+    "finite_number",
     "quiet_opencv",
     "read_color",
     "read_depth16",
@@ -41,6 +43,18 @@ def bad(path: str | Path, message: str, line: int | None = None) -> BadInputErro
     """A `BadInputError` reading ``PATH:LINE: message`` (``PATH: message`` without a line)."""
     where = f"{path}:{line}" if line is not None else f"{path}"
     return BadInputError(f"{where}: {message}")
+
+
+def finite_number(token: str, what: str, path: str | Path, line: int | None = None) -> float:
+    """``token`` as a float; BadInputError (``PATH:LINE: WHAT is not a number``, or not
+    finite) otherwise."""
+    try:
+        value = float(token)
+    except ValueError:
+        raise bad(path, f"{what} is not a number: {token!r}", line) from None
+    if not math.isfinite(value):
+        raise bad(path, f"{what} is not finite: {token!r}", line)
+    return value
 
 
 class ProblemLog:

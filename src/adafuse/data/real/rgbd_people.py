@@ -31,7 +31,6 @@ Conversion:
 
 from __future__ import annotations
 
-import math
 import re
 from collections import defaultdict
 from dataclasses import asdict, dataclass
@@ -55,6 +54,7 @@ from adafuse.data.real.problems import (
     BadInputError,
     ProblemLog,
     bad,
+    finite_number,
     read_color,
     read_depth16,
 )
@@ -180,15 +180,8 @@ def parse_track_line(text: str, *, path: str | Path = "<string>", line: int = 1,
     if len(tokens) != len(FIELDS):
         raise bad(path, f"expected {len(FIELDS)} fields (image name, timestamp, depth box "
                   f"x y w h, RGB box x y w h, visibility), got {len(tokens)}", line)
-    values = []
-    for name, token in zip(FIELDS[1:], tokens[1:], strict=True):
-        try:
-            v = float(token)
-        except ValueError:
-            raise bad(path, f"{name} is not a number: {token!r}", line) from None
-        if not math.isfinite(v):
-            raise bad(path, f"{name} is not finite: {token!r}", line)
-        values.append(v)
+    values = [finite_number(token, name, path, line)
+              for name, token in zip(FIELDS[1:], tokens[1:], strict=True)]
     timestamp, depth_box, rgb_box, vis = values[0], values[1:5], values[5:9], values[9]
     for which, (_, _, w, h) in (("depth", depth_box), ("RGB", rgb_box)):
         if w < 0 or h < 0:

@@ -44,6 +44,7 @@ __all__ = [
     "Person",
     "check_output",
     "check_splits",
+    "convert_frames",
     "write_frames",
 ]
 
@@ -348,3 +349,18 @@ def write_frames(*, items: Sequence[T], load: Callable[[T], Frame], writer: Data
             continue
         writer.add(frame)
     bar.close()
+
+
+def convert_frames(*, items: Sequence[T], load: Callable[[T], Frame], writer: DatasetWriter,
+                   problems: ProblemLog, progress: bool, desc: str, where: Path,
+                   finish: dict[str, Any]) -> ConversionSummary:
+    """`write_frames`, then `check_splits` on what was written (``--skip-bad`` may have
+    emptied a split; the error names ``where``), then ``writer.finish(**finish)``; the summary
+    carries the skipped count and the problems' notes. Call inside ``writer``'s with-block."""
+    write_frames(items=items, load=load, writer=writer, problems=problems, progress=progress,
+                 desc=desc)
+    check_splits(writer.summary.frames, where)
+    summary = writer.finish(**finish)
+    summary.skipped = problems.count
+    summary.notes.update(problems.notes)
+    return summary
