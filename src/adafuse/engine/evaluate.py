@@ -231,12 +231,11 @@ def format_report(report: dict[str, Any], iou: float = 0.6) -> str:
     lines = [f"AP at IoU {iou} (percent), {report['split']} split, {report['frames']} frames"
              + (f", sensors dropped: {report['drops']}" if report["drops"] else ""),
              "method".ljust(width) + "".join(f"{s[:13]:>14s}" for s in subsets)
-             + f"{'recall':>9s}{'EER':>7s}{'LAMR':>7s}"]
+             + f"{'recall':>9s}{'EER':>7s}"]
     for name, entry in methods.items():
         table = entry[f"iou_{iou}"]
         lines.append(name.ljust(width) + "".join(f"{pct(table[s]['ap']):>14s}" for s in subsets)
-                     + f"{pct(table['all']['recall']):>9s}{pct(table['all']['eer']):>7s}"
-                     + f"{pct(table['all'].get('lamr')):>7s}")
+                     + f"{pct(table['all']['recall']):>9s}{pct(table['all']['eer']):>7s}")
     sized = [e.get(f"by_size_iou_{iou}") for e in methods.values()]
     if all(sized):
         bins = list(sized[0])
