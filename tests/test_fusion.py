@@ -97,6 +97,55 @@ def test_missing_expert_features_are_zeros_for_the_gate_and_late_fusion_refuses(
         late(feats, present)
 
 
+def _half_informative_regions(n: int, gen: torch.Generator, directions: torch.Tensor
+                              ) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """Two experts' (n, 8, 6, 6) post-ReLU region features and labels (25% people): expert 0
+    sees the person signal in the "bright" half of the regions only, expert 1 in the other."""
+    y = (torch.rand(n, generator=gen) < 0.25).long()
+    bright = torch.rand(n, generator=gen) < 0.5
+    feats = []
+    for k, sees in enumerate((bright, ~bright)):
+        signal = (y * sees).float().view(-1, 1, 1, 1) * directions[k] * 0.5
+        feats.append(torch.relu(torch.randn(n, 8, 6, 6, generator=gen) + signal))
+    return feats, y
+
+
+@pytest.mark.parametrize("blind", [None, 1])
+def test_late_fusion_learns_what_neither_expert_knows_alone(blind):
+    """The late-fusion head with stage 2's optimiser settings must combine the experts: with
+    each expert informative on half the regions, one expert alone is right on at most
+    0.5 * 1 + 0.5 * 0.75 = 0.875 of them (background elsewhere); the head on both must do far
+    better. A head that collapses to background (0.75) or follows one expert fails. With
+    ``blind`` (expert 1's features zeroed) the same training must stay at that bound, so the
+    bound is real."""
+    from adafuse.engine.benchmark import BenchmarkConfig
+    from adafuse.engine.train_fusion import TrainFusionConfig
+
+    gen = torch.Generator().manual_seed(0)
+    torch.manual_seed(0)
+    directions = torch.randn(2, 8, 6, 6, generator=gen)
+    train, y = _half_informative_regions(4096, gen, directions)
+    test, y_test = _half_informative_regions(2048, gen, directions)
+    if blind is not None:
+        train[blind], test[blind] = torch.zeros_like(train[blind]), torch.zeros_like(test[blind])
+    defaults = TrainFusionConfig(data="", method="late", experts=(), out="")
+    head = LateFusionHead(num_experts=2, feature_channels=8)
+    opt = torch.optim.SGD(head.parameters(), lr=BenchmarkConfig.fusion_lr,
+                          momentum=defaults.momentum, weight_decay=defaults.weight_decay)
+    for _ in range(300):
+        idx = torch.randint(len(y), (128,), generator=gen)  # 2 images x 64 regions
+        loss = torch.nn.functional.cross_entropy(head([f[idx] for f in train]), y[idx])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        accuracy = float((head(test).argmax(1) == y_test).float().mean())
+    if blind is None:
+        assert accuracy > 0.97
+    else:
+        assert 0.8 < accuracy < 0.89
+
+
 def test_build_gate_choices():
     assert isinstance(build_gate("cifarnet", 2, 64), CifarNetGate)
     assert isinstance(build_gate("googlenet-xxs", 3, 128), GoogLeNetGate)

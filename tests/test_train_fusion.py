@@ -128,6 +128,32 @@ def test_ddp_two_cpu_processes_end_with_identical_gates(experts, tmp_path):
     assert json.loads((tmp_path / "run" / "config.json").read_text())["world_size"] == 2
 
 
+@pytest.mark.parametrize("split", ["val", "train+val"])
+def test_stage_2_trains_on_the_frames_of_its_train_split(experts, tmp_path, monkeypatch, split):
+    import adafuse.engine.train_fusion as tf
+
+    data, runs = experts
+    images = json.loads((data / "annotations.json").read_text())["images"]
+    split_of = {im["id"]: im["split"] for im in images}
+    seen: list[int] = []
+    step = tf.fusion_training_step
+
+    def recording(detector, head, batch, *args, **kwargs):
+        seen.extend(batch.image_ids)
+        return step(detector, head, batch, *args, **kwargs)
+
+    monkeypatch.setattr(tf, "fusion_training_step", recording)
+    n_val = sum(s == "val" for s in split_of.values())
+    n_train = sum(s == "train" for s in split_of.values())
+    iters = (n_val + n_train) // 2  # an epoch of train+val at 2 images per step
+    train_fusion(_cfg(data, runs, tmp_path / "run", iters=iters, train_split=split))
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["train_split"] == split
+    splits = {split_of[i] for i in seen}
+    assert splits == ({"val"} if split == "val" else {"train", "val"})
+    with pytest.raises(AdafuseError, match="--train-split must be one of"):
+        _cfg(data, runs, tmp_path / "x", train_split="test")
+
+
 def test_clear_errors(experts, tmp_path, capsys):
     data, runs = experts
     with pytest.raises(AdafuseError, match="at least 2 expert runs"):

@@ -15,6 +15,13 @@ def comma_list(text: str) -> tuple[str, ...]:
     return items
 
 
+def given_expert(text: str) -> tuple[str, str]:
+    modality, sep, run = text.partition("=")
+    if not sep or not modality.strip() or not run.strip():
+        raise argparse.ArgumentTypeError(f"expected MODALITY=RUN_DIR, got {text!r}")
+    return modality.strip(), run.strip()
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "benchmark",
@@ -59,6 +66,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-augment", action="store_true",
                    help="train the experts without flips and colour jitter (the release's "
                    "setting; train-expert --no-augment)")
+    p.add_argument("--expert", type=given_expert, action="append", default=[],
+                   metavar="MODALITY=RUN_DIR",
+                   help="use this finished train-expert run as the MODALITY expert instead "
+                   "of training one (repeatable; rgb+depth names the channel fusion); e.g. "
+                   "your own experts, to compare fusions on them")
     p.add_argument("--jobs", type=positive_int, default=2,
                    help="runs trained at once (the CPU threads are shared between them)")
     p.add_argument("--max-test-images", type=non_negative_int, default=0,
@@ -80,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
         fusion_iters=args.fusion_iters, expert_lr=args.expert_lr, fusion_lr=args.fusion_lr,
         scale=args.scale, jobs=args.jobs, channel_fusion=not args.no_channel_fusion,
         augment=not args.no_augment, max_test_images=args.max_test_images or None,
-        device=args.device,
+        given_experts=tuple(args.expert), device=args.device,
         progress=not args.quiet)
     result = run_benchmark(cfg)
     report_benchmark(result, command=args.command_line)

@@ -9,19 +9,21 @@ from .common import HelpFormatter, add_run_options, positive_float, positive_int
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from adafuse.detector import FUSION_METHODS
+    from adafuse.engine.train_fusion import TRAIN_SPLITS
 
     p = sub.add_parser(
         "train-fusion",
         help="training stage 2: fuse trained experts (MoDE gate, late fusion, average, "
         "switching)",
-        description="Train the fusion of M >= 2 trained experts on the val split, the experts "
-        "frozen: mode (the mixture of deep experts: a gating network weighs each expert per "
-        "region, loss -log sum_i g_i p_i), switching (the same gate used hard: the argmax "
-        "expert alone), late (a classifier on the concatenated region features) or average "
-        "(no training). Dropout after every expert layer (0.1 after ReLUs, 0.5 in FC layers) "
-        "during training only. Logs to RUN_DIR/log.csv, checkpoints atomically, and finally "
-        "writes the test split's AP (test_eval.json) and per-frame detections with gate "
-        "weights (test_frames.json). Runs under torchrun like train-expert.",
+        description="Train the fusion of M >= 2 trained experts on the val split (or "
+        "--train-split), the "
+        "experts frozen: mode (the mixture of deep experts: a gating network weighs each "
+        "expert per region, loss -log sum_i g_i p_i), switching (the same gate used hard: the"
+        " argmax expert alone), late (a classifier on the concatenated region features) or "
+        "average (no training). Dropout after every expert layer (0.1 after ReLUs, 0.5 in FC "
+        "layers) during training only. Logs to RUN_DIR/log.csv, checkpoints atomically, and "
+        "finally writes the test split's AP (test_eval.json) and per-frame detections with "
+        "gate weights (test_frames.json). Runs under torchrun like train-expert.",
         formatter_class=HelpFormatter,
     )
     p.add_argument("--method", required=True, choices=FUSION_METHODS, help="fusion method")
@@ -45,6 +47,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sensor-dropout", type=float, default=0.0,
                    help="probability per training image that one random sensor is marked "
                    "missing (beyond the paper)")
+    p.add_argument("--train-split", default="val", choices=TRAIN_SPLITS,
+                   help="frames stage 2 trains on: val (the paper's; the experts never saw "
+                   "them) or train+val / train (more worlds)")
     p.add_argument("--box-source", default="gated",
                    help="boxes of the fused detector: 'gated' (the weighted mean of the "
                    "experts' regressed boxes) or a modality name (that expert's boxes, as the "
@@ -66,7 +71,8 @@ def run(args: argparse.Namespace) -> int:
         iters=args.iters, lr=args.lr, momentum=args.momentum, weight_decay=args.weight_decay,
         lr_step=args.lr_step, lr_gamma=args.lr_gamma, relu_dropout=args.relu_dropout,
         fc_dropout=args.fc_dropout, sensor_dropout=args.sensor_dropout,
-        box_source=args.box_source, hard_negative_fraction=args.hard_negative_fraction,
+        train_split=args.train_split, box_source=args.box_source,
+        hard_negative_fraction=args.hard_negative_fraction,
         seed=args.seed, device=args.device, val_every=args.val_every,
         checkpoint_every=args.checkpoint_every, log_every=args.log_every, workers=args.workers,
         test_eval=not args.no_test_eval, max_eval_images=args.max_eval_images,

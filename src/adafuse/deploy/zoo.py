@@ -62,6 +62,7 @@ __all__ = [
     "load_model",
     "render_card",
     "save_model",
+    "write_expert_run",
     "zoo_dir",
     "zoo_names",
 ]
@@ -332,12 +333,14 @@ def _load_run(folder: Path) -> ShippedModel:
                             proposals=_expert_proposals(first), flow=flow,
                             info={"source": source}, source=folder)
     run = load_expert_run(folder)  # read_run_config: an expert run
+    # The resolved config travels into a shipped copy (save_model), so the copy can stand in
+    # for this run again (write_expert_run).
     return ShippedModel(name=folder.name, arch=run.config.arch,
                         modalities=(run.modality,), experts=[run.model.eval()],
                         method=None, fusion_head=None, scale=run.config.scale,
                         proposals=_expert_proposals(run.config),
                         flow=FlowSettings(method=run.config.flow_method),
-                        info={"source": source}, source=folder)
+                        info={"source": source, "training": {"config": cfg}}, source=folder)
 
 
 def load_model(path_or_name: str | os.PathLike[str]) -> ShippedModel:
@@ -359,6 +362,63 @@ def load_model(path_or_name: str | os.PathLike[str]) -> ShippedModel:
         return _load_shipped(zoo_dir() / name)
     raise AdafuseError(f"{name}: no such model folder, and not a shipped model (shipped: "
                        f"{', '.join(zoo_names()) or 'none'})")
+
+
+# -- shipped experts as training runs ---------------------------------------------------------
+
+def write_expert_run(name_or_folder: str | os.PathLike[str], dest: str | os.PathLike[str]
+                     ) -> Path:
+    """A ``train-expert`` run folder at ``dest`` made from a shipped single-expert model, so
+    that stage 2 (``train-fusion``, ``benchmark --expert``) can train on shipped experts.
+
+    The folder gets ``config.json`` (the resolved training config the manifest records under
+    ``training.config``), ``model.safetensors`` (the shipped weights file byte for byte, so
+    fusion runs record the shipped sha256) and ``summary.json``. The model is loaded and
+    checked first (`load_model`). A ``dest`` that already holds this model's run is reused;
+    one holding anything else is an error (nothing is overwritten). Returns ``dest``.
+    """
+    model = load_model(name_or_folder)
+    folder = model.source
+    manifest_path = None if folder is None else Path(folder) / MANIFEST_NAME
+    if manifest_path is None or not manifest_path.is_file():
+        raise AdafuseError(f"{name_or_folder}: not a shipped model folder (a training run "
+                           "can be used as an expert run as it is)")
+    manifest = json.loads(manifest_path.read_text())
+    if model.method is not None:
+        raise AdafuseError(f"{manifest_path}: a {model.method} fusion, not a single expert")
+    config = manifest.get("training", {}).get("config")
+    if not isinstance(config, dict) or config.get("modality") != model.modalities[0]:
+        raise AdafuseError(f"{manifest_path}: records no training config of its "
+                           f"{model.modalities[0]} expert (training.config), so it cannot "
+                           "stand in for a train-expert run")
+    entry = manifest["experts"][0]
+    weights = (Path(folder) / str(entry["file"])).read_bytes()
+    summary = {"step": config.get("iters"), "shipped_model": model.name,
+               "weights_sha256": _sha256(weights)}
+    dest = Path(dest)
+    if dest.exists():
+        try:
+            have = json.loads((dest / "summary.json").read_text())
+        except (OSError, ValueError):
+            have = {}
+        if have == summary and (dest / "model.safetensors").is_file() and _sha256(
+                (dest / "model.safetensors").read_bytes()) == summary["weights_sha256"]:
+            return dest
+        raise AdafuseError(f"{dest}: exists and does not hold the run of shipped model "
+                           f"{model.name}; move it away or choose another folder")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", dir=dest.parent))
+    try:
+        staging.chmod(0o755)
+        (staging / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True)
+                                             + "\n")
+        (staging / "model.safetensors").write_bytes(weights)
+        (staging / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        os.replace(staging, dest)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return dest
 
 
 # -- saving ----------------------------------------------------------------------------------
@@ -405,6 +465,8 @@ def save_model(model: ShippedModel, folder: str | os.PathLike[str], *,
         data = _weights_bytes(model.fusion_head, f"{model.method} fusion head")
         files.append((FUSION_HEAD_FILE, data))
         manifest["fusion_head"] = {"file": FUSION_HEAD_FILE, "sha256": _sha256(data)}
+    if training is None:
+        training = model.info.get("training")
     if training:
         manifest["training"] = dict(training)
     if metrics:

@@ -358,6 +358,10 @@ def report_benchmark(result: Any, *, command: str, log: Callable[[str], None] = 
         "Switching is the trained MoDE gate used hard (its argmax expert alone); channel "
         "fusion is one expert trained on the stacked channels.",
     ]
+    if cfg.given_experts:
+        header.append("Experts not trained here, used as they are: " + ", ".join(
+            f"{m} `{run}`" for m, run in cfg.given_experts) + " (their own training steps; "
+            "the expert steps above do not apply to them).")
     figures = write_figures(result, out, log=log)
     paths = write_reports(out, rows, header=header, figures=figures,
                           summary={"config": cfg.to_dict(), "seconds": result.seconds,

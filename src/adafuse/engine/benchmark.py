@@ -3,7 +3,8 @@ evaluate them all on the test split, and hand the reports to `adafuse.engine.ben
 
 The plan, for each seed and architecture (``BENCH/runs/seed<S>/<arch>/``):
 
-* one expert per modality of ``modalities`` (``rgb``, ``depth``, ``flow``);
+* one expert per modality of ``modalities`` (``rgb``, ``depth``, ``flow``), unless
+  ``given_experts`` names a finished run for it (then that run is used as it is);
 * for every fusion set, the prefixes of ``modalities`` with two or more members (rgb, depth,
   flow -> RGB-D and RGB-D-OF): channel fusion (one expert on the stacked channels, where the
   modality registry has that stack), ``mode`` (MoDE), ``late`` and ``average``; switching is
@@ -73,6 +74,10 @@ class BenchmarkConfig:
     augment: bool = True  # the experts' training augmentation (train-expert's defaults)
     val_images: int = 40  # frames of each run's final validation (its log's val_ap)
     max_test_images: int | None = None
+    # (modality, run folder) pairs: experts trained elsewhere (e.g. the shipped models, or
+    # the user's own train-expert runs), used as they are instead of being trained; a stacked
+    # modality ("rgb+depth") stands for that channel fusion. One training seed only.
+    given_experts: tuple[tuple[str, str], ...] = ()
     device: str = "auto"
     progress: bool = True
 
@@ -138,6 +143,23 @@ def plan_jobs(cfg: BenchmarkConfig) -> tuple[list[Job], list[dict[str, Any]]]:
     # them to the directory the benchmark was started from.
     root = Path(cfg.out).resolve()
     data = str(Path(cfg.data).resolve())
+    given = {m: str(Path(run).resolve()) for m, run in cfg.given_experts}
+    if len(given) != len(cfg.given_experts):
+        raise AdafuseError("given experts repeat a modality: "
+                           + ", ".join(m for m, _ in cfg.given_experts))
+    if given and cfg.seeds != 1:
+        raise AdafuseError("given experts are one training seed; use --seeds 1 with them")
+    for m, run in given.items():
+        if not (Path(run) / "model.safetensors").is_file():
+            raise AdafuseError(f"{run}: not a finished train-expert run (no "
+                               f"model.safetensors); given as the {m} expert")
+        try:
+            trained_on = json.loads((Path(run) / "config.json").read_text()).get("modality")
+        except (OSError, ValueError) as exc:
+            raise AdafuseError(f"{run}/config.json: cannot read the run config ({exc})"
+                               ) from None
+        if trained_on != m:
+            raise AdafuseError(f"{run}: an expert on {trained_on!r}, given as the {m} expert")
     common = {"data": data, "device": cfg.device, "progress": False, "test_eval": False,
               "val_every": 0, "max_eval_images": cfg.val_images}
     no_augment = {} if cfg.augment else AUGMENTATION_OFF
@@ -150,6 +172,9 @@ def plan_jobs(cfg: BenchmarkConfig) -> tuple[list[Job], list[dict[str, Any]]]:
 
             def expert(tag: str, modality: str, base: str = base, seed: int = seed,
                        arch: str = arch, group: list[str] = group) -> str:
+                if modality in given:  # trained elsewhere: evaluated, not trained
+                    group.append(given[modality])
+                    return given[modality]
                 name = f"{base}/{tag}"
                 jobs.append(Job(name=name, kind="expert", iters=cfg.expert_iters, settings={
                     **common, "modality": modality, "arch": arch, "seed": seed,
@@ -169,8 +194,10 @@ def plan_jobs(cfg: BenchmarkConfig) -> tuple[list[Job], list[dict[str, Any]]]:
                     name = f"{base}/{method}-{tag}"
                     iters = cfg.fusion_iters if method in FUSION_TRAINED else 0
                     jobs.append(Job(name=name, kind="fusion", iters=iters,
-                                    needs=tuple(single[m] for m in mods), settings={
+                                    needs=tuple(single[m] for m in mods if m not in given),
+                                    settings={
                         **common, "method": method, "seed": seed, "iters": iters,
+                        # root / an absolute path (a given expert) is that path
                         "experts": [str(root / "runs" / single[m]) for m in mods],
                         "out": str(root / "runs" / name), "lr": cfg.fusion_lr}))
                     group.append(f"runs/{name}")

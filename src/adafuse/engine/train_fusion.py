@@ -1,10 +1,11 @@
 """Training stage 2: the gate (MoDE, switching) or the late-fusion head over frozen experts.
 
 The experts come from ``adafuse train-expert`` runs and stay frozen (no gradients; a test checks
-their weights are bit-identical afterwards). Training runs on the *validation* split only, as in
-the paper, so the gate learns where each expert is right on data the experts never saw. During
-training dropout runs after every expert layer (0.1 after each ReLU, 0.5 in the fully connected
-layers, as in the authors' release) as augmentation for the gate; at test time it is off.
+their weights are bit-identical afterwards). Training runs on the *validation* split
+(``train_split`` "val", the paper's), so the gate learns where each expert is right on data the
+experts never saw; "train+val" adds the experts' own training frames. During training dropout
+runs after every expert layer (0.1 after each ReLU, 0.5 in the fully connected layers, as in
+the authors' release) as augmentation for the gate; at test time it is off.
 
 Regions are sampled as in stage 1 (64 per image, at most 25% foreground at IoU >= 0.6,
 background below 0.4, ignored people neither); hard negatives are scored by the mean of the
@@ -38,7 +39,7 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch import Tensor, nn
-from torch.utils.data import DataLoader, DistributedSampler
+from torch.utils.data import ConcatDataset, DataLoader, Dataset, DistributedSampler
 from tqdm.auto import tqdm
 
 from adafuse.core.errors import AdafuseError
@@ -73,12 +74,13 @@ from adafuse.engine.train_expert import CHECKPOINT_NAME, dataset_conditions
 from adafuse.fusion import gate_weights, mixture_nll
 from adafuse.ops import RegionSampler, SlidingWindowProposals
 
-__all__ = ["LOG_FIELDS", "TrainFusionConfig", "TrainFusionResult", "build_fusion_config",
-           "build_fused_detector", "flow_settings_for", "frames_report",
+__all__ = ["LOG_FIELDS", "TRAIN_SPLITS", "TrainFusionConfig", "TrainFusionResult",
+           "build_fusion_config", "build_fused_detector", "flow_settings_for", "frames_report",
            "fusion_training_step", "mean_weights_by_condition", "train_fusion"]
 
 LOG_FIELDS = ("step", "epoch", "lr", "loss", "fg_fraction", "mean_gate_weights",
               "images_per_s", "val_ap")
+TRAIN_SPLITS = ("val", "train+val", "train")
 _RESUMABLE_KEYS = {"iters", "val_every", "checkpoint_every", "log_every", "workers", "device",
                    "progress", "test_eval", "max_eval_images"}
 
@@ -101,6 +103,10 @@ class TrainFusionConfig:
     relu_dropout: float = 0.1
     fc_dropout: float = 0.5
     sensor_dropout: float = 0.0
+    # The frames stage 2 learns from: "val" (the paper's: the experts never saw them), or
+    # "train+val" / "train" (more worlds, for heads that learn a classifier of their own, such
+    # as late fusion, where the small val split is what limits them; docs/results.md).
+    train_split: str = "val"
     box_source: str = "gated"
     seed: int = 0
     device: str = "auto"
@@ -146,6 +152,8 @@ def build_fusion_config(**settings: Any) -> TrainFusionConfig:
         (0 <= cfg.relu_dropout < 1, "--relu-dropout must be in [0, 1)"),
         (0 <= cfg.fc_dropout < 1, "--fc-dropout must be in [0, 1)"),
         (0 <= cfg.sensor_dropout <= 1, "--sensor-dropout must be in [0, 1]"),
+        (cfg.train_split in TRAIN_SPLITS,
+         f"--train-split must be one of {', '.join(TRAIN_SPLITS)}, got {cfg.train_split!r}"),
         (cfg.images_per_batch >= 1, "--images-per-batch must be >= 1"),
         (cfg.regions_per_image >= 1, "--regions-per-image must be >= 1"),
         (0 <= cfg.hard_negative_fraction <= 1, "--hard-negative-fraction must be in [0, 1]"),
@@ -302,6 +310,11 @@ def _train(cfg: TrainFusionConfig, resume: bool, device: torch.device, rank: int
     mods = list(detector.modalities)
     val_ds = MultiModalDataset(root=cfg.data, split="val", modalities=mods, scale=scale,
                                flow=flow, annotations=data)
+    parts = [val_ds if split == "val" else
+             MultiModalDataset(root=cfg.data, split=split, modalities=mods, scale=scale,
+                               flow=flow, annotations=data)
+             for split in cfg.train_split.split("+")]
+    train_ds = parts[0] if len(parts) == 1 else ConcatDataset(parts)
     test_ds = (MultiModalDataset(root=cfg.data, split="test", modalities=mods, scale=scale,
                                  flow=flow, annotations=data) if cfg.test_eval else None)
     proposals = shared_proposals(runs, val_ds[0].size[0])
@@ -342,8 +355,8 @@ def _train(cfg: TrainFusionConfig, resume: bool, device: torch.device, rank: int
     result = TrainFusionResult(step=start, head_digest="", expert_digests_before=digests_before,
                                expert_digests_after=[])
     if cfg.iters > start:
-        _loop(cfg, detector, head, optimizer, scheduler, val_ds, proposals, device, rank,
-              world, start, resolved, result)
+        _loop(cfg, detector, head, optimizer, scheduler, train_ds, val_ds, proposals, device,
+              rank, world, start, resolved, result)
     detector.eval()
     result.expert_digests_after = [tensor_digest(e.state_dict()) for e in detector.experts]
     if result.expert_digests_after != digests_before:
@@ -392,21 +405,23 @@ def mean_weights_by_condition(res: MethodResults) -> dict[str, dict[str, float]]
 
 
 def _loop(cfg: TrainFusionConfig, detector: FusedDetector, head: nn.Module,
-          optimizer: torch.optim.Optimizer, scheduler: Any, val_ds: MultiModalDataset,
-          proposals: SlidingWindowProposals, device: torch.device, rank: int, world: int,
-          start: int, resolved: dict[str, Any], result: TrainFusionResult) -> None:
+          optimizer: torch.optim.Optimizer, scheduler: Any, train_ds: Dataset,
+          val_ds: MultiModalDataset, proposals: SlidingWindowProposals, device: torch.device,
+          rank: int, world: int, start: int, resolved: dict[str, Any],
+          result: TrainFusionResult) -> None:
     main = rank == 0
     run_dir = Path(cfg.out)
     sampler = RegionSampler(regions_per_image=cfg.regions_per_image, fg_fraction=cfg.fg_fraction,
                             hard_negative_fraction=cfg.hard_negative_fraction,
                             hard_negative_pool=cfg.hard_negative_pool)
-    dist_sampler = DistributedSampler(val_ds, num_replicas=world, rank=rank, shuffle=True,
+    dist_sampler = DistributedSampler(train_ds, num_replicas=world, rank=rank, shuffle=True,
                                       seed=cfg.seed, drop_last=True)
     if len(dist_sampler) < cfg.images_per_batch:
-        raise AdafuseError(f"{cfg.data}: the val split has {len(val_ds)} images, fewer than "
-                           f"{cfg.images_per_batch} per batch x {world} processes")
+        raise AdafuseError(f"{cfg.data}: the {cfg.train_split} split has {len(train_ds)} "
+                           f"images, fewer than {cfg.images_per_batch} per batch x {world} "
+                           "processes")
     batches = StepBatches(dist_sampler, cfg.images_per_batch, start)
-    loader = DataLoader(val_ds, batch_sampler=batches, collate_fn=collate_multimodal,
+    loader = DataLoader(train_ds, batch_sampler=batches, collate_fn=collate_multimodal,
                         num_workers=cfg.workers, pin_memory=device.type == "cuda")
     net: nn.Module = head
     if world > 1:
@@ -461,8 +476,8 @@ def _loop(cfg: TrainFusionConfig, detector: FusedDetector, head: nn.Module,
                 window, weights_window, t_window = [], [], now
             validate = cfg.val_every > 0 and step % cfg.val_every == 0
             if main and (validate or step == cfg.iters):
-                # Validation AP on the training (val) split itself: stage 2 has no other
-                # held-out split; it tracks fitting, not generalisation.
+                # Validation AP on the val split, which stage 2 trains on: there is no
+                # other held-out split; it tracks fitting, not generalisation.
                 res = detect_all(val_ds, proposals, fused={cfg.method: detector},
                                  device=device, max_images=cfg.max_eval_images)[cfg.method]
                 ap = evaluate_by_condition(res.image_results(), 0.6)["all"].ap
