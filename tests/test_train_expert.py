@@ -198,8 +198,8 @@ def test_clear_errors(tiny_data, tmp_path):
         _cfg(tiny_data, tmp_path / "r", recipe="fast")
     with pytest.raises(AdafuseError, match="--warmup-iters must be in"):
         _cfg(tiny_data, tmp_path / "r", warmup_iters=4)
-    with pytest.raises(AdafuseError, match="unknown modality 'thermal'"):
-        _cfg(tiny_data, tmp_path / "r", modality="thermal")
+    with pytest.raises(AdafuseError, match="unknown modality 'sonar'"):
+        _cfg(tiny_data, tmp_path / "r", modality="sonar")
     root = tmp_path / "rgb_only"
     shutil.copytree(tiny_data, root)
     shutil.rmtree(root / "depth")
