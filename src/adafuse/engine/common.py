@@ -1,5 +1,6 @@
-"""Pieces shared by the training loops of both stages: device and process-group setup, seeded
-step batches, the per-step seeds, the CSV/TensorBoard log, atomic JSON files."""
+"""Pieces of the training loop (`adafuse.engine.trainer`) and of both stages around it: device
+and process-group setup, seeded step batches, the per-step seeds, the CSV/TensorBoard log, the
+resume settings check, atomic JSON files."""
 
 from __future__ import annotations
 

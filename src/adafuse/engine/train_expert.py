@@ -9,6 +9,9 @@ x0.96 every 30000). A step is one batch of 2 images per process with 64 sampled 
 (`adafuse.data.augment`: horizontal flips, colour jitter of camera channels only); without it
 the RGB expert learned the training worlds' colours (AP 11.7 on train frames, 1.7 on test).
 
+The loop (steps, log, validation, checkpoints, resume, DDP) is `adafuse.engine.trainer.Trainer`;
+this module supplies the expert, its solver, the training set and the step (`training_step`).
+
 Reproducibility: the model is initialised from ``seed``; the image order of each epoch is
 DistributedSampler's permutation of ``(seed, epoch)``; before each step the torch generators
 (dropout) and the region sampler's generator are seeded from ``(seed, step, rank)``. A run
@@ -32,16 +35,13 @@ from __future__ import annotations
 import json
 import math
 import platform
-import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-import torch.distributed as dist
 from torch import Tensor, nn
-from torch.utils.data import DataLoader, DistributedSampler
 from tqdm import tqdm
 
 from adafuse.core.errors import AdafuseError
@@ -49,22 +49,8 @@ from adafuse.data.augment import TrainAugmentation
 from adafuse.data.flow import FlowSettings
 from adafuse.data.loader import Batch, DetectionDataset, collate_samples, load_dataset_index
 from adafuse.data.modalities import get_modality
-from adafuse.engine.checkpoint import (
-    load_checkpoint,
-    load_matching_weights,
-    restore_rng_state,
-    save_checkpoint,
-    save_weights,
-    tensor_digest,
-)
-from adafuse.engine.common import (
-    CsvLog,
-    StepBatches,
-    check_resume,
-    run_distributed,
-    step_seed,
-    write_json,
-)
+from adafuse.engine.checkpoint import load_matching_weights, save_weights, tensor_digest
+from adafuse.engine.common import run_distributed, write_json
 from adafuse.engine.metrics import (
     APResult,
     ImageResult,
@@ -72,6 +58,13 @@ from adafuse.engine.metrics import (
     evaluate_by_size,
 )
 from adafuse.engine.plots import plot_training_curves
+from adafuse.engine.trainer import (
+    CHECKPOINT_NAME,
+    StepOutput,
+    Trainer,
+    check_ranks_agree,
+    restore_checkpoint,
+)
 from adafuse.models import ARCHITECTURES, FastRCNNExpert, build_expert, fast_rcnn_loss
 from adafuse.models.losses import FastRCNNLoss
 from adafuse.ops import RegionSampler, SlidingWindowProposals, geometric_heights
@@ -126,7 +119,6 @@ RECIPES: dict[str, dict[str, Any]] = {
 }
 OPTIMIZERS = ("sgd", "adamw")
 LR_SCHEDULES = ("step", "cosine")
-CHECKPOINT_NAME = "checkpoint.safetensors"
 # Settings that may change between a run and its --resume (they do not change the weights).
 _RESUMABLE_KEYS = {"iters", "val_every", "checkpoint_every", "log_every", "workers", "device",
                    "test_eval", "max_eval_images", "progress"}
@@ -506,18 +498,11 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
     scheduler = build_scheduler(optimizer, cfg)
     start = 0
     if resume:
-        ckpt = load_checkpoint(ckpt_path)
         # A cosine schedule ends at --iters: changing it would change the weights.
         resumable = _RESUMABLE_KEYS - ({"iters"} if cfg.lr_schedule == "cosine" else set())
-        check_resume(ckpt.config, cfg.to_dict(), resumable=resumable,
-                     path_keys={"data", "out", "init_weights"}, path=ckpt_path)
-        try:
-            model.load_state_dict(ckpt.model)
-            optimizer.load_state_dict(ckpt.optimizer)
-        except (RuntimeError, ValueError, KeyError) as exc:
-            raise AdafuseError(f"{ckpt_path}: does not fit this model ({exc})") from None
-        scheduler.load_state_dict(ckpt.scheduler)
-        restore_rng_state(ckpt.rng)
+        ckpt = restore_checkpoint(ckpt_path, settings=cfg.to_dict(), resumable=resumable,
+                                  path_keys={"data", "out", "init_weights"}, model=model,
+                                  optimizer=optimizer, scheduler=scheduler, what="model")
         start = ckpt.step
         resolved.update({k: ckpt.config[k] for k in ("init_weights_sha256", "init_weights_kept")
                          if k in ckpt.config})
@@ -531,92 +516,35 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
                                    fg_fraction=cfg.fg_fraction,
                                    hard_negative_fraction=cfg.hard_negative_fraction,
                                    hard_negative_pool=cfg.hard_negative_pool)
-    dist_sampler = DistributedSampler(train_ds, num_replicas=world, rank=rank, shuffle=True,
-                                      seed=cfg.seed, drop_last=True)
-    if len(dist_sampler) < cfg.images_per_batch:
-        raise AdafuseError(
-            f"{cfg.data}: the train split has {len(train_ds)} images, fewer than "
-            f"{cfg.images_per_batch} per batch x {world} processes"
-        )
-    batches = StepBatches(dist_sampler, cfg.images_per_batch, start,
-                          augment_seed=None if augmentation is None else cfg.seed)
-    loader = DataLoader(train_ds, batch_sampler=batches, collate_fn=collate_samples,
-                        num_workers=cfg.workers, pin_memory=device.type == "cuda")
-    net: nn.Module = model
-    if world > 1:
-        net = nn.parallel.DistributedDataParallel(
-            model, device_ids=[device.index] if device.type == "cuda" else None
-        )
-    log = CsvLog(run_dir, start, enabled=main, fields=LOG_FIELDS)
-    result = TrainResult(step=start, weights_digest="")
-    bar = tqdm(total=cfg.iters, initial=start, desc=f"train {cfg.arch}/{cfg.modality}",
-               disable=not (main and cfg.progress), dynamic_ncols=True)
-    window: list[tuple[float, float, float, float]] = []
-    t_window = time.perf_counter()
-    t_start, images_done = time.perf_counter(), 0
 
-    def checkpoint(step: int) -> None:
-        if main:
-            save_checkpoint(ckpt_path, model=model.state_dict(),
-                            optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(),
-                            step=step, config=resolved)
+    def step_loss(net: nn.Module, batch: Batch, generator: torch.Generator) -> StepOutput:
+        loss, n_fg, n_reg = training_step(net, batch, proposals, region_sampler, generator,
+                                          device)
+        return StepOutput(loss=loss.total, values={
+            "cls_loss": float(loss.classification.detach()),
+            "box_loss": float(loss.box_regression.detach()),
+            "fg_fraction": n_fg / max(n_reg, 1)})
 
-    it = iter(loader)
-    step = start
-    try:
-        while step < cfg.iters:
-            batch = next(it)
-            seed = step_seed(cfg.seed, step, rank)
-            torch.manual_seed(seed)
-            gen = torch.Generator().manual_seed(seed + 1)
-            net.train()
-            loss, n_fg, n_reg = training_step(net, batch, proposals, region_sampler, gen,
-                                              device)
-            optimizer.zero_grad(set_to_none=True)
-            loss.total.backward()
-            optimizer.step()
-            scheduler.step()
-            step += 1
-            images_done += len(batch)
-            window.append((float(loss.total.detach()), float(loss.classification.detach()),
-                           float(loss.box_regression.detach()), n_fg / max(n_reg, 1)))
-            if not math.isfinite(window[-1][0]):
-                raise AdafuseError(f"training diverged at step {step} (loss {window[-1][0]}); "
-                                   "lower --lr")
-            bar.update(1)
-            if step % cfg.log_every == 0 or step == cfg.iters:
-                mean = np.mean(np.asarray(window), axis=0)
-                now = time.perf_counter()
-                ips = len(window) * cfg.images_per_batch * world / max(now - t_window, 1e-9)
-                bar.set_postfix(loss=f"{mean[0]:.3f}", cls=f"{mean[1]:.3f}", box=f"{mean[2]:.3f}")
-                result.loss_history.append((step, float(mean[0])))
-                log.write({"step": step, "epoch": step // batches.steps_per_epoch,
-                           "lr": optimizer.param_groups[1]["lr"], "loss": float(mean[0]),
-                           "cls_loss": float(mean[1]), "box_loss": float(mean[2]),
-                           "fg_fraction": float(mean[3]), "images_per_s": ips})
-                window, t_window = [], now
-            validate = cfg.val_every > 0 and step % cfg.val_every == 0
-            if main and (validate or step == cfg.iters):
-                res = evaluate_expert(model, val_ds, proposals, device,
-                                      max_images=cfg.max_eval_images)
-                result.val_history.append((step, res["all"].ap))
-                log.write({"step": step, "val_ap": res["all"].ap})
-                bar.write(f"step {step}: val AP@0.6 {100 * res['all'].ap:.1f}")
-            if step % cfg.checkpoint_every == 0 or step == cfg.iters:
-                checkpoint(step)
-    finally:
-        bar.close()
-        log.close()
-        del it
-    elapsed = time.perf_counter() - t_start
-    result.images_per_second = images_done * world / elapsed if elapsed > 0 else 0.0
-    result.step = step
-    result.weights_digest = tensor_digest(model.state_dict())
-    if world > 1:
-        digests: list[Any] = [None] * world
-        dist.all_gather_object(digests, result.weights_digest)
-        if len(set(digests)) != 1:
-            raise RuntimeError(f"DDP ranks ended with different weights: {digests}")
+    def validation_ap() -> float:
+        return evaluate_expert(model, val_ds, proposals, device,
+                               max_images=cfg.max_eval_images)["all"].ap
+
+    trainer = Trainer(config=cfg, model=model, optimizer=optimizer, scheduler=scheduler,
+                      train_set=train_ds, collate_fn=collate_samples, step_fn=step_loss,
+                      evaluate=validation_ap, log_fields=LOG_FIELDS, run_config=resolved,
+                      device=device, rank=rank, world=world,
+                      name=f"train {cfg.arch}/{cfg.modality}",
+                      train_set_name=f"{cfg.data}: the train split",
+                      augment_seed=None if augmentation is None else cfg.seed,
+                      # param group 0 is CifarNet's conv1 at its own rate (build_optimizer)
+                      lr_group=1, bar_fields={"loss": "loss", "cls": "cls_loss",
+                                              "box": "box_loss"})
+    loop = trainer.run(start=start)
+    step = loop.step
+    result = TrainResult(step=step, weights_digest=tensor_digest(model.state_dict()),
+                         val_history=loop.val_history, loss_history=loop.loss_history,
+                         images_per_second=loop.images_per_second)
+    check_ranks_agree(result.weights_digest, world=world, what="weights")
     if main:
         save_weights(run_dir / "model.safetensors", model.state_dict(), resolved)
         if test_ds is not None:

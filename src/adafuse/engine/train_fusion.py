@@ -18,8 +18,8 @@ one expert chosen at random is marked missing (features zeroed, weight removed),
 also learns from frames with a sensor gone.
 
 Seeding, atomic checkpoints, ``--resume`` to the same result, CSV/TensorBoard logs, periodic
-validation AP and DistributedDataParallel (torchrun) work as in stage 1
-(`adafuse.engine.train_expert`). Outputs in RUN_DIR: ``config.json``, ``log.csv``,
+validation AP and DistributedDataParallel (torchrun) are stage 1's: both stages train through
+`adafuse.engine.trainer.Trainer`. Outputs in RUN_DIR: ``config.json``, ``log.csv``,
 ``checkpoint.safetensors``, ``model.safetensors`` (the fusion head; the experts stay in their
 own runs, named with their weights' sha256 in the config), ``test_eval.json`` and
 ``test_frames.json`` (per frame: detections with their expert weights, and the frame's mean
@@ -30,38 +30,22 @@ from __future__ import annotations
 
 import math
 import platform
-import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-import torch.distributed as dist
 from torch import Tensor, nn
-from torch.utils.data import ConcatDataset, DataLoader, Dataset, DistributedSampler
-from tqdm.auto import tqdm
+from torch.utils.data import ConcatDataset, Dataset
 
 from adafuse.core.errors import AdafuseError
 from adafuse.data.flow import FlowSettings
 from adafuse.data.loader import load_dataset_index
 from adafuse.data.multimodal import MultiModalBatch, MultiModalDataset, collate_multimodal
 from adafuse.detector import FUSION_METHODS, FusedDetector, build_fusion_head
-from adafuse.engine.checkpoint import (
-    load_checkpoint,
-    restore_rng_state,
-    save_checkpoint,
-    save_weights,
-    tensor_digest,
-)
-from adafuse.engine.common import (
-    CsvLog,
-    StepBatches,
-    check_resume,
-    run_distributed,
-    step_seed,
-    write_json,
-)
+from adafuse.engine.checkpoint import save_weights, tensor_digest
+from adafuse.engine.common import run_distributed, write_json
 from adafuse.engine.experts_io import (
     ExpertRun,
     check_compatible,
@@ -70,7 +54,15 @@ from adafuse.engine.experts_io import (
 )
 from adafuse.engine.fused_eval import MethodResults, detect_all
 from adafuse.engine.metrics import evaluate_by_condition
-from adafuse.engine.train_expert import CHECKPOINT_NAME, dataset_conditions
+from adafuse.engine.train_expert import dataset_conditions
+from adafuse.engine.trainer import (
+    CHECKPOINT_NAME,
+    StepOutput,
+    Trainer,
+    TrainerResult,
+    check_ranks_agree,
+    restore_checkpoint,
+)
 from adafuse.fusion import gate_weights, mixture_nll
 from adafuse.ops import RegionSampler, SlidingWindowProposals
 
@@ -337,37 +329,28 @@ def _train(cfg: TrainFusionConfig, resume: bool, device: torch.device, rank: int
                                                  gamma=cfg.lr_gamma) if optimizer else None)
     start = 0
     if resume:
-        ckpt = load_checkpoint(ckpt_path)
-        check_resume(ckpt.config, cfg.to_dict(), resumable=_RESUMABLE_KEYS,
-                     path_keys={"data", "out", "experts"}, path=ckpt_path)
-        try:
-            head.load_state_dict(ckpt.model)
-            optimizer.load_state_dict(ckpt.optimizer)
-        except (RuntimeError, ValueError, KeyError, AttributeError) as exc:
-            raise AdafuseError(f"{ckpt_path}: does not fit this fusion head ({exc})") from None
-        scheduler.load_state_dict(ckpt.scheduler)
-        restore_rng_state(ckpt.rng)
-        start = ckpt.step
+        start = restore_checkpoint(ckpt_path, settings=cfg.to_dict(), resumable=_RESUMABLE_KEYS,
+                                   path_keys={"data", "out", "experts"}, model=head,
+                                   optimizer=optimizer, scheduler=scheduler,
+                                   what="fusion head").step
     if main:
         run_dir.mkdir(parents=True, exist_ok=True)
         write_json(run_dir / "config.json", resolved)
 
     result = TrainFusionResult(step=start, head_digest="", expert_digests_before=digests_before,
                                expert_digests_after=[])
-    if cfg.iters > start:
-        _loop(cfg, detector, head, optimizer, scheduler, train_ds, val_ds, proposals, device,
-              rank, world, start, resolved, result)
+    if cfg.iters > start:  # (average has nothing to train)
+        loop = _train_head(cfg, detector, optimizer, scheduler, train_ds, val_ds, proposals,
+                           device, rank, world, start, resolved)
+        result.step = loop.step
+        result.loss_history, result.val_history = loop.loss_history, loop.val_history
     detector.eval()
     result.expert_digests_after = [tensor_digest(e.state_dict()) for e in detector.experts]
     if result.expert_digests_after != digests_before:
         raise RuntimeError("stage 2 changed an expert's weights; experts must stay frozen")
     state = head.state_dict() if head is not None else {}
     result.head_digest = tensor_digest(state) if state else ""
-    if world > 1:
-        digests: list[Any] = [None] * world
-        dist.all_gather_object(digests, result.head_digest)
-        if len(set(digests)) != 1:
-            raise RuntimeError(f"DDP ranks ended with different fusion heads: {digests}")
+    check_ranks_agree(result.head_digest, world=world, what="fusion heads")
     if main:
         save_weights(run_dir / "model.safetensors", state, resolved)
         if test_ds is not None:
@@ -404,92 +387,49 @@ def mean_weights_by_condition(res: MethodResults) -> dict[str, dict[str, float]]
             for c, ws in groups.items()}
 
 
-def _loop(cfg: TrainFusionConfig, detector: FusedDetector, head: nn.Module,
-          optimizer: torch.optim.Optimizer, scheduler: Any, train_ds: Dataset,
-          val_ds: MultiModalDataset, proposals: SlidingWindowProposals, device: torch.device,
-          rank: int, world: int, start: int, resolved: dict[str, Any],
-          result: TrainFusionResult) -> None:
-    main = rank == 0
-    run_dir = Path(cfg.out)
+def _train_head(cfg: TrainFusionConfig, detector: FusedDetector,
+                optimizer: torch.optim.Optimizer, scheduler: Any, train_ds: Dataset,
+                val_ds: MultiModalDataset, proposals: SlidingWindowProposals,
+                device: torch.device, rank: int, world: int, start: int,
+                resolved: dict[str, Any]) -> TrainerResult:
+    """The fusion head's steps from ``start`` to ``cfg.iters`` through `Trainer`: the frozen
+    experts run in train mode (stage-2 dropout), the log adds the mean gate weights."""
     sampler = RegionSampler(regions_per_image=cfg.regions_per_image, fg_fraction=cfg.fg_fraction,
                             hard_negative_fraction=cfg.hard_negative_fraction,
                             hard_negative_pool=cfg.hard_negative_pool)
-    dist_sampler = DistributedSampler(train_ds, num_replicas=world, rank=rank, shuffle=True,
-                                      seed=cfg.seed, drop_last=True)
-    if len(dist_sampler) < cfg.images_per_batch:
-        raise AdafuseError(f"{cfg.data}: the {cfg.train_split} split has {len(train_ds)} "
-                           f"images, fewer than {cfg.images_per_batch} per batch x {world} "
-                           "processes")
-    batches = StepBatches(dist_sampler, cfg.images_per_batch, start)
-    loader = DataLoader(train_ds, batch_sampler=batches, collate_fn=collate_multimodal,
-                        num_workers=cfg.workers, pin_memory=device.type == "cuda")
-    net: nn.Module = head
-    if world > 1:
-        net = nn.parallel.DistributedDataParallel(
-            head, device_ids=[device.index] if device.type == "cuda" else None)
-    log = CsvLog(run_dir, start, enabled=main, fields=LOG_FIELDS)
-    name = "+".join(detector.modalities)
-    bar = tqdm(total=cfg.iters, initial=start, desc=f"train {cfg.method}/{name}",
-               disable=not (main and cfg.progress), dynamic_ncols=True)
-    window: list[tuple[float, float]] = []
-    weights_window: list[Tensor] = []
-    t_window = time.perf_counter()
     for e in detector.experts:
         e.set_dropout(relu_p=cfg.relu_dropout, fc_p=cfg.fc_dropout)
-    it = iter(loader)
-    step = start
-    try:
-        while step < cfg.iters:
-            batch = next(it)
-            seed = step_seed(cfg.seed, step, rank)
-            torch.manual_seed(seed)
-            gen = torch.Generator().manual_seed(seed + 1)
-            detector.train()  # the experts' stage-2 dropout is on in train mode only
-            out = fusion_training_step(detector, net, batch, proposals, sampler, gen, device,
-                                       cfg.sensor_dropout)
-            optimizer.zero_grad(set_to_none=True)
-            out.loss.backward()
-            optimizer.step()
-            scheduler.step()
-            step += 1
-            window.append((float(out.loss.detach()),
-                           out.num_foreground / max(out.num_regions, 1)))
-            if out.mean_weights is not None:
-                weights_window.append(out.mean_weights.cpu())
-            if not math.isfinite(window[-1][0]):
-                raise AdafuseError(f"stage 2 diverged at step {step} (loss {window[-1][0]}); "
-                                   "lower --lr")
-            bar.update(1)
-            if step % cfg.log_every == 0 or step == cfg.iters:
-                mean = np.mean(np.asarray(window), axis=0)
-                now = time.perf_counter()
-                ips = len(window) * cfg.images_per_batch * world / max(now - t_window, 1e-9)
-                gw = (" ".join(f"{m}={float(w):.2f}" for m, w in
-                               zip(detector.modalities, torch.stack(weights_window).mean(0),
-                                   strict=True)) if weights_window else "")
-                bar.set_postfix(loss=f"{mean[0]:.3f}")
-                result.loss_history.append((step, float(mean[0])))
-                log.write({"step": step, "epoch": step // batches.steps_per_epoch,
-                           "lr": optimizer.param_groups[0]["lr"], "loss": float(mean[0]),
-                           "fg_fraction": float(mean[1]), "mean_gate_weights": gw,
-                           "images_per_s": ips})
-                window, weights_window, t_window = [], [], now
-            validate = cfg.val_every > 0 and step % cfg.val_every == 0
-            if main and (validate or step == cfg.iters):
-                # Validation AP on the val split, which stage 2 trains on: there is no
-                # other held-out split; it tracks fitting, not generalisation.
-                res = detect_all(val_ds, proposals, fused={cfg.method: detector},
-                                 device=device, max_images=cfg.max_eval_images)[cfg.method]
-                ap = evaluate_by_condition(res.image_results(), 0.6)["all"].ap
-                result.val_history.append((step, ap))
-                log.write({"step": step, "val_ap": ap})
-                bar.write(f"step {step}: val AP@0.6 {100 * ap:.1f}")
-            if main and (step % cfg.checkpoint_every == 0 or step == cfg.iters):
-                save_checkpoint(run_dir / CHECKPOINT_NAME, model=head.state_dict(),
-                                optimizer=optimizer.state_dict(),
-                                scheduler=scheduler.state_dict(), step=step, config=resolved)
-    finally:
-        bar.close()
-        log.close()
-        del it
-    result.step = step
+    gate_window: list[Tensor] = []  # (M,) mean gate weights of the steps since the last row
+
+    def step_loss(net: nn.Module, batch: MultiModalBatch,
+                  generator: torch.Generator) -> StepOutput:
+        detector.train()  # the experts' stage-2 dropout is on in train mode only
+        out = fusion_training_step(detector, net, batch, proposals, sampler, generator, device,
+                                   cfg.sensor_dropout)
+        if out.mean_weights is not None:
+            gate_window.append(out.mean_weights.cpu())
+        return StepOutput(loss=out.loss,
+                          values={"fg_fraction": out.num_foreground / max(out.num_regions, 1)})
+
+    def mean_gate_weights() -> dict[str, str]:
+        text = (" ".join(f"{m}={float(w):.2f}" for m, w in
+                         zip(detector.modalities, torch.stack(gate_window).mean(0), strict=True))
+                if gate_window else "")
+        gate_window.clear()
+        return {"mean_gate_weights": text}
+
+    def validation_ap() -> float:
+        # Validation AP on the val split, which stage 2 trains on: there is no other
+        # held-out split; it tracks fitting, not generalisation.
+        res = detect_all(val_ds, proposals, fused={cfg.method: detector}, device=device,
+                         max_images=cfg.max_eval_images)[cfg.method]
+        return evaluate_by_condition(res.image_results(), 0.6)["all"].ap
+
+    trainer = Trainer(config=cfg, model=detector.fusion_head, optimizer=optimizer,
+                      scheduler=scheduler, train_set=train_ds, collate_fn=collate_multimodal,
+                      step_fn=step_loss, evaluate=validation_ap, log_fields=LOG_FIELDS,
+                      run_config=resolved, device=device, rank=rank, world=world,
+                      name=f"train {cfg.method}/{'+'.join(detector.modalities)}",
+                      train_set_name=f"{cfg.data}: the {cfg.train_split} split",
+                      log_extra=mean_gate_weights)
+    return trainer.run(start=start)
