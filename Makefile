@@ -4,7 +4,7 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: venv demo demo-quick test lint clean-demo
+.PHONY: venv demo demo-quick demo-scratch test lint clean-demo
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -15,13 +15,17 @@ $(STAMP): pyproject.toml constraints.txt
 ## venv: create .venv with adafuse and the tested versions of its dependencies (constraints.txt)
 venv: $(STAMP)
 
-## demo: dataset, every expert and fusion, evaluation and report into demo/ (~7 min, 2 cores)
+## demo: dataset, stage 2 on the shipped experts, every method evaluated, report into demo/
 demo: $(STAMP)
 	$(BIN)/adafuse demo --out demo
 
-## demo-quick: the same at a smaller size into demo-quick/ (~3 min)
+## demo-quick: the same at a smaller size into demo-quick/
 demo-quick: $(STAMP)
 	$(BIN)/adafuse demo --quick
+
+## demo-scratch: every expert and fusion trained from scratch (short schedules) into demo-scratch/
+demo-scratch: $(STAMP)
+	$(BIN)/adafuse demo --from-scratch
 
 ## test: run the test suite (and ruff)
 test: $(STAMP)
@@ -29,4 +33,4 @@ test: $(STAMP)
 	$(BIN)/pytest
 
 clean-demo:
-	rm -rf demo demo-quick
+	rm -rf demo demo-quick demo-scratch demo-scratch-quick

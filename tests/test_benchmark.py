@@ -141,10 +141,65 @@ def test_tiny_benchmark_end_to_end_and_reuse(tiny_data, tmp_path):
         json.dumps(report["methods"], sort_keys=True)
 
 
+def _fake_expert_run(folder, modality: str) -> str:
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps({"modality": modality,
+                                                    "arch": "cifarnet-bn"}))
+    (folder / "model.safetensors").write_bytes(b"x")
+    return str(folder)
+
+
+def test_plan_with_given_experts_trains_only_the_rest(tmp_path):
+    rgb = _fake_expert_run(tmp_path / "mine-rgb", "rgb")
+    channel = _fake_expert_run(tmp_path / "mine-rgbd", "rgb+depth")
+    cfg = BenchmarkConfig(data=str(tmp_path), out=str(tmp_path / "b"),
+                          modalities=("rgb", "depth"),
+                          given_experts=(("rgb", rgb), ("rgb+depth", channel)))
+    jobs, groups = plan_jobs(cfg)
+    by_name = {j.name.split("/")[-1]: j for j in jobs}
+    assert list(by_name) == ["depth", "mode-rgbd", "late-rgbd", "average-rgbd"]
+    # The given run is used by path and is nothing to wait for; the depth expert is.
+    assert by_name["mode-rgbd"].settings["experts"][0] == rgb
+    assert by_name["mode-rgbd"].needs == ("seed0/cifarnet-bn/depth",)
+    assert groups[0]["runs"][:3] == [rgb, "runs/seed0/cifarnet-bn/depth", channel]
+
+
+@pytest.mark.parametrize("problem", ["modality", "unfinished", "seeds"])
+def test_plan_refuses_bad_given_experts(tmp_path, problem):
+    run = _fake_expert_run(tmp_path / "run", "depth" if problem == "modality" else "rgb")
+    if problem == "unfinished":
+        (tmp_path / "run" / "model.safetensors").unlink()
+    cfg = BenchmarkConfig(data=str(tmp_path), out=str(tmp_path / "b"),
+                          seeds=2 if problem == "seeds" else 1, given_experts=(("rgb", run),))
+    match = {"modality": "an expert on 'depth', given as the rgb expert",
+             "unfinished": "not a finished train-expert run", "seeds": "--seeds 1"}[problem]
+    with pytest.raises(AdafuseError, match=match):
+        plan_jobs(cfg)
+
+
+def test_demo_plans_at_quick_size(tmp_path):
+    from adafuse.engine.demo import demo_benchmark_config, demo_size
+
+    shipped = demo_size(quick=True, from_scratch=False)
+    given = [(m, _fake_expert_run(tmp_path / name, m)) for m, name in shipped.shipped]
+    cfg = demo_benchmark_config(tmp_path / "demo", tmp_path, shipped, given_experts=given)
+    jobs, groups = plan_jobs(cfg)
+    # Stage 2 only, on the shipped experts: MoDE, late fusion and average (switching is the
+    # MoDE gate used hard), then all six methods evaluated together.
+    assert [j.name.split("/")[-1] for j in jobs] == ["mode-rgbd", "late-rgbd", "average-rgbd"]
+    assert {j.kind for j in jobs} == {"fusion"} and len(groups[0]["runs"]) == 6
+    assert cfg.scale == 0.5 and cfg.max_test_images == shipped.test_images
+    with pytest.raises(AdafuseError, match="exactly the experts"):
+        demo_benchmark_config(tmp_path / "demo", tmp_path, shipped, given_experts=given[:2])
+    scratch = demo_size(quick=True, from_scratch=True)
+    jobs = plan_jobs(demo_benchmark_config(tmp_path / "s", tmp_path, scratch))[0]
+    assert len(jobs) == 11 and jobs[0].iters == scratch.expert_iters
+
+
 def test_demo_dataset_is_reused_and_never_replaced(tmp_path):
     from adafuse.engine.demo import DemoSize, _dataset
 
-    size = DemoSize(frames=8, worlds=(2, 2, 2), width=160, height=120, expert_iters=1,
+    size = DemoSize(frames=8, worlds=(2, 2, 2), size=(160, 120), expert_iters=1,
                     fusion_iters=1, fusion_lr=0.001, val_images=1, test_images=1)
     logs: list[str] = []
     data = _dataset(tmp_path, size, 0, False, logs.append)

@@ -342,7 +342,8 @@ def test_detector_is_exported_lazily():
 
 # -- shipped models --------------------------------------------------------------------------
 
-EXPECTED_AP = {"mode-rgbd-cifarnet": 64.2, "cifarnet-rgb": 50.0, "cifarnet-depth": 58.1}
+EXPECTED_AP = {"mode-rgbd-cifarnet": 64.2, "cifarnet-rgb": 50.0, "cifarnet-depth": 58.1,
+               "channel-rgbd-cifarnet": 62.0}
 
 
 def test_shipped_models_load_and_carry_their_cards(tiny_data):
@@ -369,6 +370,40 @@ def test_shipped_models_load_and_carry_their_cards(tiny_data):
     rgb, depth = read_frame(tiny_data, rec)
     result = Detector(model=mode, color_order="bgr")(rgb, depth)
     assert np.allclose(result.weights.sum(axis=1), 1, atol=1e-5)
+
+
+def test_a_shipped_expert_becomes_a_run_that_stage_2_can_train_on(tmp_path):
+    from adafuse.deploy.zoo import write_expert_run
+    from adafuse.engine.demo import DEMO_SIZES
+    from adafuse.engine.experts_io import load_expert_run
+
+    run = write_expert_run("cifarnet-rgb", tmp_path / "rgb")
+    loaded = load_expert_run(run)
+    manifest = json.loads((zoo_dir() / "cifarnet-rgb" / "model.json").read_text())
+    # The same bytes: a fusion trained on the run records the shipped file's sha256.
+    assert loaded.weights_sha256 == manifest["experts"][0]["sha256"]
+    assert loaded.config.modality == "rgb" and loaded.config.scale == manifest["scale"]
+    assert loaded.config.iters == 6000 and loaded.config.recipe == "default"
+    shipped = load_model("cifarnet-rgb").experts[0].state_dict()
+    assert all(torch.equal(v, shipped[k]) for k, v in loaded.model.state_dict().items())
+    assert write_expert_run("cifarnet-rgb", run) == run  # already there: reused
+    with pytest.raises(AdafuseError, match="does not hold the run of shipped model "
+                                           "cifarnet-depth"):
+        write_expert_run("cifarnet-depth", run)
+    with pytest.raises(AdafuseError, match="a mode fusion, not a single expert"):
+        write_expert_run("mode-rgbd-cifarnet", tmp_path / "mode")
+    copy = tmp_path / "no-config"
+    shutil.copytree(zoo_dir() / "cifarnet-rgb", copy)
+    del manifest["training"]["config"]
+    (copy / "model.json").write_text(json.dumps(manifest))
+    with pytest.raises(AdafuseError, match="records no training config"):
+        write_expert_run(copy, tmp_path / "x")
+    assert not (tmp_path / "x").exists()
+    # Every expert the demo takes from the zoo is there and records its config.
+    for size in DEMO_SIZES.values():
+        for _modality, name in size.shipped:
+            assert "config" in json.loads((zoo_dir() / name / "model.json").read_text())[
+                "training"]
 
 
 @pytest.fixture()

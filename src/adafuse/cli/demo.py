@@ -7,30 +7,44 @@ import argparse
 from .common import HelpFormatter, non_negative_int, positive_int
 
 
+def _describe(size) -> str:
+    data = (f"{size.frames or 'the default preset'}"
+            + (" frames" if size.frames else "")
+            + (f" at {size.size[0]}x{size.size[1]}" if size.size else ""))
+    what = (f"stage 2 {size.fusion_iters} steps on the shipped "
+            + ", ".join(name for _, name in size.shipped) if size.shipped else
+            f"experts {size.expert_iters} steps, fusions {size.fusion_iters}")
+    test = f"{size.test_images} test frames" if size.test_images else "all test frames"
+    return f"{data}, {what}, {test}"
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from adafuse.engine.demo import DEMO_SIZES
 
-    sizes = "; ".join(f"{k}: {s.frames} frames of {sum(s.worlds)} worlds at "
-                      f"{s.width}x{s.height}, experts {s.expert_iters} steps, fusions "
-                      f"{s.fusion_iters}, {s.test_images} test frames evaluated"
-                      for k, s in DEMO_SIZES.items())
+    sizes = "; ".join(f"{k}: {_describe(s)}" for k, s in DEMO_SIZES.items())
     p = sub.add_parser(
         "demo",
-        help="build a small InOutDoor-Sim, train every expert and fusion, evaluate, and "
-        "write a report (about 7 minutes on 2 CPU cores; --quick about 3)",
-        description="The paper's experiment end to end on a small InOutDoor-Sim: generate "
-        "the dataset into OUT/inoutdoor-sim, run `adafuse benchmark` with one seed into "
-        "OUT/benchmark (RGB, depth and flow CifarNet experts; for RGB-D and RGB-D-OF "
-        "average, channel fusion, switching, late fusion and MoDE), and write "
-        f"OUT/benchmark/index.html with the tables and figures. Sizes: {sizes}. Running it "
-        "again reuses what is already there.",
+        help="the paper's experiment on InOutDoor-Sim: MoDE and every baseline on the "
+        "shipped experts (or everything from scratch), evaluated, with a report",
+        description="By default: generate InOutDoor-Sim's default preset (the shipped "
+        "models' data) into OUT/inoutdoor-sim, take the shipped RGB, depth and RGB-D "
+        "channel-fusion experts as they are, train stage 2 here (MoDE and late fusion on "
+        "the val split; average and switching need no training), evaluate every method on "
+        "the test split and write OUT/benchmark/index.html with the tables and figures. "
+        "With --from-scratch: a smaller InOutDoor-Sim and every expert (RGB, depth, flow), "
+        "channel fusion and fusion for RGB-D and RGB-D-OF trained here with short "
+        f"schedules. Variants: {sizes}. Running it again reuses what is already there.",
         formatter_class=HelpFormatter,
     )
     p.add_argument("--out", default=None,
-                   help="output folder (default: demo, or demo-quick with --quick)")
+                   help="output folder (default: demo, demo-quick, demo-scratch or "
+                   "demo-scratch-quick)")
     p.add_argument("--quick", action="store_true", help="the smaller, faster variant")
+    p.add_argument("--from-scratch", action="store_true",
+                   help="train every expert here instead of using the shipped ones")
     p.add_argument("--seed", type=non_negative_int, default=0,
-                   help="seed of the generated dataset")
+                   help="seed of the generated dataset (the shipped experts were trained on "
+                   "seed 0's training split; another seed tests them on other worlds)")
     p.add_argument("--jobs", type=positive_int, default=2, help="runs trained at once")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -38,12 +52,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from adafuse.engine.demo import run_demo
+    from pathlib import Path
 
-    out = args.out or ("demo-quick" if args.quick else "demo")
-    done = run_demo(out, quick=args.quick, jobs=args.jobs, seed=args.seed,
-                    device=args.device, progress=not args.quiet,
-                    command=args.command_line)
+    from adafuse.deploy.zoo import write_expert_run
+    from adafuse.engine.demo import demo_size, run_demo
+
+    size = demo_size(quick=args.quick, from_scratch=args.from_scratch)
+    out = Path(args.out or ("demo" + ("-scratch" if args.from_scratch else "")
+                            + ("-quick" if args.quick else "")))
+    given = [(modality, str(write_expert_run(name, out / "shipped" / name)))
+             for modality, name in size.shipped]
+    done = run_demo(out, size=size, given_experts=given, jobs=args.jobs, seed=args.seed,
+                    device=args.device, progress=not args.quiet, command=args.command_line)
     secs = done["seconds"]
     print(f"demo finished in {secs['total'] / 60:.1f} min (dataset {secs['dataset']:.0f} s, "
           f"training {secs['train']:.0f} s, evaluation {secs['evaluate']:.0f} s)")
