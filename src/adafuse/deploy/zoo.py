@@ -406,19 +406,29 @@ def write_expert_run(name_or_folder: str | os.PathLike[str], dest: str | os.Path
             return dest
         raise AdafuseError(f"{dest}: exists and does not hold the run of shipped model "
                            f"{model.name}; move it away or choose another folder")
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", dir=dest.parent))
+    _write_folder(dest, [
+        ("config.json", (json.dumps(config, indent=2, sort_keys=True) + "\n").encode()),
+        ("model.safetensors", weights),
+        ("summary.json", (json.dumps(summary, indent=2) + "\n").encode())])
+    return dest
+
+
+def _write_folder(folder: Path, files: Sequence[tuple[str, bytes]]) -> None:
+    """Write ``files`` (name, bytes) as ``folder``: into a staging folder beside it, then one
+    rename, so a reader never sees half a folder; an existing ``folder`` is replaced (the
+    callers decide whether it may be)."""
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
     try:
-        staging.chmod(0o755)
-        (staging / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True)
-                                             + "\n")
-        (staging / "model.safetensors").write_bytes(weights)
-        (staging / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        os.replace(staging, dest)
+        staging.chmod(0o755)  # mkdtemp makes it private; a model folder is data to share
+        for fname, data in files:
+            (staging / fname).write_bytes(data)
+        if folder.exists():
+            shutil.rmtree(folder)
+        os.replace(staging, folder)
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
-    return dest
 
 
 # -- saving ----------------------------------------------------------------------------------
@@ -473,18 +483,7 @@ def save_model(model: ShippedModel, folder: str | os.PathLike[str], *,
         manifest["metrics"] = dict(metrics)
     files.append((MANIFEST_NAME, (json.dumps(manifest, indent=2) + "\n").encode()))
     files.append((CARD_NAME, render_card(manifest).encode()))
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
-    try:
-        staging.chmod(0o755)  # mkdtemp makes it private; a model folder is data to share
-        for fname, data in files:
-            (staging / fname).write_bytes(data)
-        if folder.exists():
-            shutil.rmtree(folder)
-        os.replace(staging, folder)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
+    _write_folder(folder, files)
     return folder
 
 
