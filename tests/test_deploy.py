@@ -34,7 +34,7 @@ DEPLOYMENT_DOC = Path(__file__).resolve().parents[1] / "docs" / "deployment.md"
 
 
 def random_model(modalities=("rgb", "depth"), method="mode", seed=0, box_source="gated",
-                 scale=1.0, arch="cifarnet") -> ShippedModel:
+                 scale=1.0, arch="cifarnet", gate_input="regions") -> ShippedModel:
     """Untrained experts whose person probabilities straddle the 0.05 threshold, so the
     pruning and the pre-filter both have work to do."""
     torch.manual_seed(seed)
@@ -53,7 +53,7 @@ def random_model(modalities=("rgb", "depth"), method="mode", seed=0, box_source=
             e.head.bbox_pred.weight.normal_(0.0, 0.01)
         experts.append(e.eval())
     c = experts[0].feature_shape[0]
-    head = build_fusion_head(method, arch, len(experts), c, 6) if method else None
+    head = build_fusion_head(method, arch, len(experts), c, 6, gate_input) if method else None
     if head is not None:
         with torch.no_grad():
             for p in head.parameters():
@@ -215,6 +215,32 @@ def test_fast_path_of_other_heads_equals_the_evaluation(tiny_data):
     rgb, depth = read_frame(tiny_data, rec)
     for given in ((rgb, depth), (None, depth)):
         _compare(fast(*given), Detector(model=model, color_order="bgr", fast=False)(*given))
+
+
+def test_a_frame_context_gate_takes_the_fast_path_and_equals_the_evaluation(tiny_data):
+    model = random_model(method="mode", seed=3, gate_input="regions+frame")
+    fast = Detector(model=model, color_order="bgr")
+    assert fast._flat is not None and fast._flat.context_weight is not None
+    ds = MultiModalDataset(root=tiny_data, split="test", modalities=["rgb", "depth"])
+    res = detect_all(ds, model.proposals.build(ds[0].size[0]), fused={"f": fast.fused},
+                     device=torch.device("cpu"))
+    ref = Detector(model=model, color_order="bgr", fast=False)
+    for rec, frame in zip(ds.images, res["f"].frames, strict=True):
+        rgb, depth = read_frame(tiny_data, rec)
+        a = fast(rgb, depth)
+        _compare(a, ref(rgb, depth))
+        np.testing.assert_allclose(a.scores, frame.result.det_scores, atol=1e-5)
+        np.testing.assert_allclose(a.weights, frame.det_weights, atol=1e-5)
+        _compare(fast(None, depth), ref(None, depth))
+    # Without its context block the gate's weights would differ: the context is used.
+    flat = fast._flat
+    rgb, depth = read_frame(tiny_data, ds.images[0])
+    kept = flat.context_weight
+    flat.context_weight = [torch.zeros_like(w) for w in kept]
+    try:
+        assert not np.allclose(fast(rgb, depth).weights, ref(rgb, depth).weights, atol=1e-3)
+    finally:
+        flat.context_weight = kept
 
 
 def test_fast_path_equals_the_evaluation_without_a_sensor(tiny_data):

@@ -130,10 +130,12 @@ def test_video_falls_back_to_gif_where_mp4_cannot_be_opened(tmp_path, monkeypatc
         assert gif.n_frames == 3 and gif.size == (30, 20)
 
 
-@pytest.mark.parametrize("method", ["mode", "switching", "average", "late", None])
-def test_the_export_graph_computes_what_the_detector_does(method):
+@pytest.mark.parametrize("method,gate_input", [
+    ("mode", "regions"), ("mode", "regions+frame"), ("switching", "regions"),
+    ("average", "regions"), ("late", "regions"), (None, "regions")])
+def test_the_export_graph_computes_what_the_detector_does(method, gate_input):
     mods = ("rgb", "depth") if method else ("depth",)
-    model = random_model(mods, method=method)
+    model = random_model(mods, method=method, gate_input=gate_input)
     net = ExportableDetector(model=model)
     inputs = example_inputs(model, 120, 160)
     m = len(mods)
@@ -153,12 +155,17 @@ def test_the_export_graph_computes_what_the_detector_does(method):
     np.testing.assert_allclose(got[2], out.weights, atol=1e-6)
 
 
-@pytest.mark.parametrize("arch", ["cifarnet", "cifarnet-bn"])
-def test_onnx_export_matches_pytorch_in_onnxruntime(tmp_path, capsys, arch):
+@pytest.mark.parametrize("arch,gate_input", [("cifarnet", "regions"),
+                                             ("cifarnet-bn", "regions"),
+                                             ("cifarnet-bn", "regions+frame")])
+def test_onnx_export_matches_pytorch_in_onnxruntime(tmp_path, capsys, arch, gate_input):
     pytest.importorskip("onnx")
     ort = pytest.importorskip("onnxruntime")
-    model = random_model(method="mode", seed=4, arch=arch)
+    model = random_model(method="mode", seed=4, arch=arch, gate_input=gate_input)
     shipped = save_model(model, tmp_path / "tiny-mode")
+    manifest = json.loads((shipped / "model.json").read_text())
+    assert manifest["fusion_head"]["gate_input"] == gate_input
+    assert load_model(shipped).fusion_head.frame_context == (gate_input == "regions+frame")
     path = tmp_path / "model.onnx"
     assert cli_main(["export", "--model", str(shipped), "--out", str(path), "--height", "120",
                      "--width", "160", "--check"]) == 0

@@ -14,9 +14,10 @@ def _experts(m: int, seed: int = 0) -> list:
     return [build_expert("cifarnet").eval() for _ in range(m)]
 
 
-def _detector(method: str, m: int = 2, box_source: str = "gated") -> FusedDetector:
+def _detector(method: str, m: int = 2, box_source: str = "gated",
+              gate_input: str = "regions") -> FusedDetector:
     mods = ["rgb", "depth", "flow"][:m]
-    head = build_fusion_head(method, "cifarnet", m, 64)
+    head = build_fusion_head(method, "cifarnet", m, 64, gate_input=gate_input)
     return FusedDetector(experts=_experts(m), modalities=mods, method=method, fusion_head=head,
                          box_source=box_source)
 
@@ -140,16 +141,20 @@ def test_bad_configurations_are_refused():
                       method="average", fusion_head=None)
 
 
-@pytest.mark.parametrize("method", ["mode", "late"])
+@pytest.mark.parametrize("method", ["mode", "late", "mode+frame"])
 @pytest.mark.parametrize("present", [None, [True, False]])
 def test_head_on_distinct_rois_matches_the_head_on_every_region(method, present):
     if method == "late" and present is not None:
         pytest.skip("late fusion refuses a missing sensor")
-    det = _detector(method).eval()
+    method, _, context = method.partition("+")
+    det = _detector(method, gate_input="regions+frame" if context else "regions").eval()
     g = torch.Generator().manual_seed(3)
-    images = [torch.randn(1, 3, 96, 128, generator=g) * 50 for _ in range(2)]
-    xy = torch.rand(3000, 2, generator=g) * torch.tensor([100.0, 70.0])
-    boxes = [torch.cat((xy, xy + torch.rand(3000, 2, generator=g) * 30 + 4), 1)]
+    # Two frames: with frame context each distinct RoI must read its own frame's context.
+    images = [torch.randn(2, 3, 96, 128, generator=g) * 50 for _ in range(2)]
+    boxes = []
+    for _ in range(2):
+        xy = torch.rand(3000, 2, generator=g) * torch.tensor([100.0, 70.0])
+        boxes.append(torch.cat((xy, xy + torch.rand(3000, 2, generator=g) * 30 + 4), 1))
     mask = None if present is None else torch.tensor(present)
     with torch.no_grad():
         outs = det.expert_outputs(images, boxes)
@@ -158,8 +163,27 @@ def test_head_on_distinct_rois_matches_the_head_on_every_region(method, present)
         # The same outputs with one map per region: the head runs on every region.
         dense = [ExpertOutput(distinct_features=o.features, class_logits=o.class_logits,
                               class_probs=o.class_probs, box_deltas=o.box_deltas,
-                              regions_per_image=o.regions_per_image) for o in outs]
+                              regions_per_image=o.regions_per_image,
+                              frame_features=o.frame_features) for o in outs]
         slow = det.fuse(dense, boxes, mask)
     torch.testing.assert_close(fast.fused_probs, slow.fused_probs, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(fast.weights, slow.weights, rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(fast.boxes, slow.boxes, rtol=1e-5, atol=1e-4)
+
+
+def test_a_frame_context_gate_sees_the_frame_not_only_the_region():
+    """The same windows on two frames that differ outside them: the paper's gate gives them
+    the same weights, a gate with frame context does not."""
+    g = torch.Generator().manual_seed(5)
+    frame = torch.randn(1, 3, 96, 256, generator=g) * 50
+    other = frame.clone()  # the same left half: the windows' receptive fields
+    other[:, :, :, 160:] = torch.randn(1, 3, 96, 96, generator=g) * 50
+    boxes = [torch.tensor([[4.0, 4.0, 40.0, 90.0], [10.0, 20.0, 50.0, 80.0]])] * 2
+    for gate_input, differ in (("regions", False), ("regions+frame", True)):
+        det = _detector("mode", gate_input=gate_input).eval()
+        with torch.no_grad():
+            out = det([torch.cat((frame, other))] * 2, boxes)
+        a, b = out.weights.split([2, 2])
+        assert (not torch.allclose(a, b, atol=1e-6)) == differ
+    with pytest.raises(AdafuseError, match="for a gate"):
+        build_fusion_head("late", "cifarnet", 2, 64, gate_input="regions+frame")

@@ -153,3 +153,33 @@ def test_build_gate_choices():
         build_gate("resnet", 2, 64)
     with pytest.raises(ValueError, match="at least 2"):
         CifarNetGate(num_experts=1)
+
+
+def test_a_frame_context_gate_reads_each_experts_context_after_the_regions():
+    gate = build_gate("cifarnet-bn", 2, 4, pool_size=2, gate_input="regions+frame")
+    assert gate.frame_context and gate.layers[1].in_features == 2 * 4 * 4 + 2 * 4
+    regions = [torch.zeros(3, 4, 2, 2), torch.zeros(3, 4, 2, 2)]
+    context = [torch.arange(12.0).view(3, 4), -torch.ones(3, 4)]
+    with torch.no_grad():
+        # Hidden unit 0 = the sum of expert 0's context, unit 1 = expert 1's; logits = hidden.
+        first, last = gate.layers[1], gate.layers[3]
+        for param in gate.parameters():
+            param.zero_()
+        first.weight[0, 32:36] = 1.0
+        first.weight[1, 36:40] = -1.0
+        last.weight[0, 0] = 1.0
+        last.weight[1, 1] = 1.0
+        logits = gate(regions, context=context)
+        torch.testing.assert_close(logits, torch.tensor([[6.0, 4.0], [22.0, 4.0],
+                                                         [38.0, 4.0]]))
+        # A missing expert's context is zeros, as its maps are.
+        logits = gate(regions, torch.tensor([True, False]), context=context)
+        torch.testing.assert_close(logits[:, 1], torch.zeros(3))
+    with pytest.raises(ValueError, match="frame context"):
+        gate(regions)
+    with pytest.raises(ValueError, match="regions only"):
+        build_gate("cifarnet", 2, 4, pool_size=2)(regions, context=context)
+    with pytest.raises(ValueError, match="CifarNet experts only"):
+        build_gate("googlenet-xxs", 2, 128, gate_input="regions+frame")
+    with pytest.raises(ValueError, match="unknown gate input"):
+        build_gate("cifarnet", 2, 64, gate_input="frame")

@@ -57,6 +57,21 @@ def test_experts_stay_bit_identical_and_the_gate_learns(experts, tmp_path):
     assert [r.split(",")[0] for r in rows] == ["2", "4", "6", "6"]  # 3 loss rows, 1 val AP
 
 
+def test_a_frame_context_gate_trains_and_evaluates_from_its_config(experts, tmp_path):
+    data, runs = experts
+    res = train_fusion(_cfg(data, runs, tmp_path / "ctx", gate_input="regions+frame"))
+    assert res.step == 4
+    cfg = json.loads((tmp_path / "ctx" / "config.json").read_text())
+    assert cfg["gate_input"] == "regions+frame"
+    report, _ = evaluate_runs([tmp_path / "ctx"], data=data, split="test", device="cpu",
+                              progress=False)
+    assert report["methods"]["ctx"]["frames_without_input"] == 0
+    with pytest.raises(AdafuseError, match="--gate-input"):
+        _cfg(data, runs, tmp_path / "x", method="late", gate_input="regions+frame")
+    with pytest.raises(AdafuseError, match="--gate-input"):
+        _cfg(data, runs, tmp_path / "x", gate_input="everything")
+
+
 def test_resume_equals_uninterrupted(experts, tmp_path):
     data, runs = experts
     whole = train_fusion(_cfg(data, runs, tmp_path / "a", iters=4))

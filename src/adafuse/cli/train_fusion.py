@@ -10,6 +10,7 @@ from .common import HelpFormatter, add_run_options, positive_float, positive_int
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from adafuse.detector import FUSION_METHODS
     from adafuse.engine.train_fusion import TRAIN_SPLITS
+    from adafuse.fusion import GATE_INPUTS
 
     p = sub.add_parser(
         "train-fusion",
@@ -50,6 +51,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--train-split", default="val", choices=TRAIN_SPLITS,
                    help="frames stage 2 trains on: val (the paper's; the experts never saw "
                    "them) or train+val / train (more worlds)")
+    p.add_argument("--gate-input", default="regions", choices=GATE_INPUTS,
+                   help="what the gate (mode, switching) reads: regions (the paper's gate: "
+                   "each expert's pooled region maps) or regions+frame (also each expert's "
+                   "frame context, the mean of its whole feature map: how dark or blurred the "
+                   "frame looks to it; CifarNet experts)")
     p.add_argument("--box-source", default="gated",
                    help="boxes of the fused detector: 'gated' (the weighted mean of the "
                    "experts' regressed boxes) or a modality name (that expert's boxes, as the "
@@ -71,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
         iters=args.iters, lr=args.lr, momentum=args.momentum, weight_decay=args.weight_decay,
         lr_step=args.lr_step, lr_gamma=args.lr_gamma, relu_dropout=args.relu_dropout,
         fc_dropout=args.fc_dropout, sensor_dropout=args.sensor_dropout,
-        train_split=args.train_split, box_source=args.box_source,
+        train_split=args.train_split, gate_input=args.gate_input, box_source=args.box_source,
         hard_negative_fraction=args.hard_negative_fraction,
         seed=args.seed, device=args.device, val_every=args.val_every,
         checkpoint_every=args.checkpoint_every, log_every=args.log_every, workers=args.workers,

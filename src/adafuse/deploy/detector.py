@@ -143,7 +143,8 @@ def _placeholder(expert: FastRCNNExpert, n: int, device: torch.device) -> Expert
                         class_logits=torch.zeros((n, k), device=device),
                         class_probs=torch.zeros((n, k), device=device),
                         box_deltas=torch.zeros((n, 4 * k), device=device),
-                        regions_per_image=(n,))
+                        regions_per_image=(n,),
+                        frame_features=torch.zeros((1, c), device=device))
 
 
 def _flat_expert(flat: FlatHeads, k: int, plan: RoIPoolPlan, table: Tensor, rows: Tensor
@@ -405,9 +406,10 @@ class Detector:
         return outs
 
     def _expert_tables(self, k: int, image: Tensor, size: tuple[int, int]
-                       ) -> tuple[RoIPoolPlan, Tensor, Tensor | None, float, float]:
+                       ) -> tuple[RoIPoolPlan, Tensor, Tensor | None, float, float, Tensor]:
         """Expert k's backbone (channels-last), pooling table and pre-filter logits; returns
-        them with the backbone's and the rest's seconds. Runs in an expert thread."""
+        them with the backbone's and the rest's seconds and the frame features (1, C) (the
+        context a gate may read). Runs in an expert thread."""
         t0 = time.perf_counter()
         x = image.to(self.device).contiguous(memory_format=torch.channels_last)
         fmap = self._backbones[k](x)
@@ -416,13 +418,14 @@ class Detector:
         table = plan.table(fmap)
         logits = (self._prefilters[k].logits(plan, table) if self._prefilters is not None
                   else None)
-        return plan, table, logits, t1 - t0, time.perf_counter() - t1
+        frame = fmap.mean(dim=(2, 3))
+        return plan, table, logits, t1 - t0, time.perf_counter() - t1, frame
 
     def _tables(self, frame: EncodedFrame, timings: dict[str, float]
-                ) -> tuple[RoIPoolPlan, dict[int, Tensor], Tensor]:
+                ) -> tuple[RoIPoolPlan, dict[int, Tensor], Tensor, dict[int, Tensor]]:
         """Backbones, each present expert's pooling table, and the distinct rounded windows
         that can pass the threshold (all when the pre-filter does not apply). Returns the
-        plan, {expert: table} and those distinct indices."""
+        plan, {expert: table}, those distinct indices and {expert: frame features (1, C)}."""
         present = [k for k, m in enumerate(self.modalities) if m in frame.images]
         jobs = {k: (self._expert_tables, k, frame.images[self.modalities[k]], frame.size)
                 for k in present}
@@ -431,6 +434,7 @@ class Detector:
         wall = time.perf_counter() - t0
         plan = done[present[0]][0]
         tables = {k: r[1] for k, r in done.items()}
+        frames = {k: r[5] for k, r in done.items()}
         # Stage times are wall-clock: with experts in parallel threads, the slowest's.
         backbones = max(r[3] for r in done.values()) if self._pool is not None else sum(
             r[3] for r in done.values())
@@ -442,7 +446,7 @@ class Detector:
             rows = torch.nonzero(best > floor).squeeze(1)
         else:
             rows = torch.arange(plan.num_distinct, device=self.device)
-        return plan, tables, rows
+        return plan, tables, rows, frames
 
     def _run_per_expert(self, jobs: dict[int, tuple]) -> dict[int, Any]:
         """{k: (fn, *args)} -> {k: fn(*args)}, in the expert threads when there are several
@@ -465,7 +469,8 @@ class Detector:
         return probs[:, idx, PERSON].amax(dim=1) > self.score_threshold
 
     def _entries_flat(self, plan: RoIPoolPlan, tables: dict[int, Tensor], rows: Tensor,
-                      present: list[bool], timings: dict[str, float]) -> _Entries:
+                      present: list[bool], frames: dict[int, Tensor],
+                      timings: dict[str, float]) -> _Entries:
         """Experts and fusion per distinct window with `FlatHeads` (CifarNet): the
         arithmetic of FusedDetector.fuse on features kept in the gathered layout."""
         t0 = time.perf_counter()
@@ -485,7 +490,7 @@ class Detector:
         t1 = time.perf_counter()
         timings["heads"] += t1 - t0
         method = self.model.method
-        fusion = flat.fusion_logits(terms) if terms else None
+        fusion = flat.fusion_logits(terms, frames) if terms else None
         if keep is not None:
             rows, probs, deltas = rows[keep], probs[keep], deltas[keep]
             fusion = None if fusion is None else fusion[keep]
@@ -516,7 +521,7 @@ class Detector:
                         weights=weights, gate_logits=gate_logits, late_logits=late_logits)
 
     def _entries_structured(self, plan: RoIPoolPlan, tables: dict[int, Tensor], rows: Tensor,
-                            present: list[bool], regions: Tensor,
+                            present: list[bool], regions: Tensor, frames: dict[int, Tensor],
                             timings: dict[str, float]) -> _Entries:
         """Experts per distinct window through their own head modules (any architecture),
         fused by FusedDetector.fuse."""
@@ -535,7 +540,8 @@ class Detector:
                                    class_logits=logits,
                                    class_probs=torch.softmax(logits, dim=1),
                                    box_deltas=torch.cat([q[2] for q in parts]),
-                                   regions_per_image=(int(rows.shape[0]),))
+                                   regions_per_image=(int(rows.shape[0]),),
+                                   frame_features=frames[k])
         keep = self._keep(torch.stack([outs[k].class_probs if k in outs else
                                        torch.zeros_like(next(iter(outs.values())).class_probs)
                                        for k in range(len(self.experts))], dim=1), present)
@@ -567,12 +573,13 @@ class Detector:
         """The fast path: experts and fusion once per distinct rounded window (identical
         pooled maps give identical outputs), boxes per window. Returns boxes, scores,
         weights and frame weights as `detect_encoded` does."""
-        plan, tables, rows = self._tables(frame, timings)
+        plan, tables, rows, frames = self._tables(frame, timings)
         size, m, thr = frame.size, len(self.modalities), self.score_threshold
         if self._flat is not None:
-            entries = self._entries_flat(plan, tables, rows, present, timings)
+            entries = self._entries_flat(plan, tables, rows, present, frames, timings)
         else:
-            entries = self._entries_structured(plan, tables, rows, present, regions, timings)
+            entries = self._entries_structured(plan, tables, rows, present, regions, frames,
+                                               timings)
         t1 = time.perf_counter()
         # Windows whose distinct entry survived, and each one's row in the entries.
         position = torch.full((plan.num_distinct,), -1, dtype=torch.int64, device=self.device)

@@ -73,8 +73,10 @@ class ExportableDetector(nn.Module):
         base = ["scores", "boxes"]
         return base + (["weights", "expert_scores"] if self.method is not None else [])
 
-    def _expert(self, k: int, image: Tensor, rois: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """(features (R, C, P, P), probs (R, 2), person boxes (R, 4)) of expert k."""
+    def _expert(self, k: int, image: Tensor, rois: Tensor
+                ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """(features (R, C, P, P), probs (R, 2), person boxes (R, 4), frame features (1, C))
+        of expert k."""
         e = self.experts[k]
         head = e.head
         fmap = e.backbone(image)
@@ -86,14 +88,14 @@ class ExportableDetector(nn.Module):
         probs = torch.softmax(head.cls_score(hidden), dim=1)
         deltas = head.bbox_pred(hidden)
         boxes = e.box_coder.decode(deltas[:, 4 * PERSON:4 * PERSON + 4], rois)
-        return features, probs, boxes
+        return features, probs, boxes, fmap.mean(dim=(2, 3))
 
     def forward(self, *inputs: Tensor) -> tuple[Tensor, ...]:
         m = len(self.modalities)
         images, rois = inputs[:m], inputs[m]
         outs = [self._expert(k, images[k], rois) for k in range(m)]
         if self.method is None:
-            _, probs, boxes = outs[0]
+            _, probs, boxes, _ = outs[0]
             return probs[:, PERSON], boxes
         present = inputs[m + 1].to(torch.bool)
         probs = torch.stack([o[1] for o in outs], dim=1)            # (R, M, 2)
@@ -101,7 +103,12 @@ class ExportableDetector(nn.Module):
         mask = present.view(1, m).expand(probs.shape[0], m)
         features = [o[0] * present[k].to(o[0].dtype) for k, o in enumerate(outs)]
         if self.method in ("mode", "switching"):
-            logits = self.fusion_head(features)
+            if self.fusion_head.frame_context:
+                context = [o[3].expand(probs.shape[0], -1) * present[k].to(o[3].dtype)
+                           for k, o in enumerate(outs)]
+                logits = self.fusion_head(features, context=context)
+            else:
+                logits = self.fusion_head(features)
             weights = torch.softmax(logits.masked_fill(~mask, float("-inf")), dim=1)
             if self.method == "switching":
                 choice = weights.argmax(dim=1, keepdim=True)

@@ -251,8 +251,10 @@ class FlatHeads:
     layout: no transposed copy per region, no concatenation, no multiplication by the
     presence mask (a missing expert's block of the gate's first layer is skipped, which is
     what multiplying its features by zero does). Each expert's class, box and gate-block
-    rows are stacked into one matrix, so its features are read once. Everything after (the
-    softmax, the gate's later layers, the mixture) is the original modules and functions.
+    rows are stacked into one matrix, so its features are read once. A gate with frame context
+    adds each present expert's context block of its first layer once per frame. Everything
+    after (the softmax, the gate's later layers, the mixture) is the original modules and
+    functions.
 
     Args:
         experts: the experts (all `head_is_linear`).
@@ -276,6 +278,11 @@ class FlatHeads:
             self.weight.append(bins_last_weight(torch.cat(rows), c, p).contiguous())
             self.bias.append(torch.cat([b.detach() for b in bias]))
         self.gate_bias = None if first is None else first.bias.detach()
+        # The frame-context columns follow the M region blocks (CifarNetGate's layout).
+        start = len(experts) * block
+        self.context_weight = ([first.weight[:, start + k * c:start + (k + 1) * c].detach()
+                                for k in range(len(experts))]
+                               if getattr(fusion_head, "frame_context", False) else None)
         self.gate_rest = None if fusion_head is None else nn.Sequential(
             *list(fusion_head.layers)[2:])
 
@@ -293,6 +300,8 @@ class FlatHeads:
 
     def to(self, device: torch.device) -> FlatHeads:
         self.weight = [w.to(device) for w in self.weight]
+        if self.context_weight is not None:
+            self.context_weight = [w.to(device) for w in self.context_weight]
         self.bias = [b.to(device) for b in self.bias]
         if self.gate_bias is not None:
             self.gate_bias = self.gate_bias.to(device)
@@ -306,10 +315,19 @@ class FlatHeads:
         gate = out[:, 5 * k_cls:] if self.hidden else None
         return out[:, :k_cls], out[:, k_cls:5 * k_cls], gate
 
-    def fusion_logits(self, terms: list[Tensor]) -> Tensor:
+    def fusion_logits(self, terms: list[Tensor], context: dict[int, Tensor] | None = None
+                      ) -> Tensor:
         """The fusion head's output (N, M or classes) from the present experts' first-layer
-        terms (`run`); a missing expert contributes nothing (its maps are zeros)."""
+        terms (`run`); a missing expert contributes nothing (its maps are zeros). A gate with
+        frame context also needs ``context`` {expert k: its (1, C) frame features}, present
+        experts only."""
         hidden = terms[0]
         for t in terms[1:]:
             hidden = hidden + t
-        return self.gate_rest(hidden + self.gate_bias)
+        bias = self.gate_bias
+        if self.context_weight is not None:
+            if context is None:
+                raise ValueError("this gate reads the experts' frame context; pass context")
+            for k, f in context.items():
+                bias = bias + f @ self.context_weight[k].t()
+        return self.gate_rest(hidden + bias)

@@ -44,7 +44,12 @@ from torch import Tensor, nn
 from adafuse.core.errors import AdafuseError
 from adafuse.data.flow import FLOW_METHODS, FlowSettings
 from adafuse.data.modalities import get_modality
-from adafuse.detector import FUSION_METHODS, FusedDetector, build_fusion_head
+from adafuse.detector import (
+    FUSION_METHODS,
+    FusedDetector,
+    build_fusion_head,
+    gate_input_of,
+)
 from adafuse.models import ARCHITECTURES, FastRCNNExpert, build_expert
 from adafuse.ops.proposals import (
     DEFAULT_ASPECT_RATIOS,
@@ -287,9 +292,14 @@ def _load_shipped(folder: Path) -> ShippedModel:
     head = None
     if method is not None:
         c, p, _ = experts[0].feature_shape
-        head = build_fusion_head(method, arch, len(experts), c, p)
+        entry = m.get("fusion_head")
+        gate_input = str(entry.get("gate_input", "regions")) if isinstance(entry, dict) else (
+            "regions")
+        try:
+            head = build_fusion_head(method, arch, len(experts), c, p, gate_input)
+        except AdafuseError as exc:
+            raise _manifest_error(path, f"bad fusion head entry ({exc})") from None
         if head is not None:
-            entry = m.get("fusion_head")
             if not isinstance(entry, dict) or "file" not in entry:
                 raise _manifest_error(path, f"a {method} model needs a \"fusion_head\" entry "
                                       "with a \"file\"")
@@ -475,6 +485,8 @@ def save_model(model: ShippedModel, folder: str | os.PathLike[str], *,
         data = _weights_bytes(model.fusion_head, f"{model.method} fusion head")
         files.append((FUSION_HEAD_FILE, data))
         manifest["fusion_head"] = {"file": FUSION_HEAD_FILE, "sha256": _sha256(data)}
+        if model.method in ("mode", "switching"):
+            manifest["fusion_head"]["gate_input"] = gate_input_of(model.fusion_head)
     if training is None:
         training = model.info.get("training")
     if training:
@@ -510,7 +522,11 @@ def render_card(manifest: Mapping[str, Any]) -> str:
               f"| modalities | {', '.join(mods)} |",
               f"| fusion | {manifest.get('method') or 'none (a single expert)'} |",
               f"| boxes | {manifest.get('box_source', 'gated')} |",
-              f"| input scale | {manifest.get('scale', 1.0)} |", ""]
+              f"| input scale | {manifest.get('scale', 1.0)} |"]
+    head = manifest.get("fusion_head")
+    if isinstance(head, dict) and "gate_input" in head:
+        lines.append(f"| gate input | {head['gate_input']} |")
+    lines.append("")
     lines += ["Use it:", "", "```",
               f"adafuse detect --model {manifest['name']} --input DIR --out OUT",
               "```", ""]

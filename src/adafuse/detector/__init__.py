@@ -8,6 +8,8 @@ from .fused import (
     MissingSensorError,
     build_fusion_head,
     detections_from_output,
+    frame_context,
+    gate_input_of,
 )
 
 __all__ = [
@@ -18,4 +20,6 @@ __all__ = [
     "MissingSensorError",
     "build_fusion_head",
     "detections_from_output",
+    "frame_context",
+    "gate_input_of",
 ]

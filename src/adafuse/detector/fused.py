@@ -41,7 +41,8 @@ from adafuse.ops.boxes import postprocess_detections
 from adafuse.ops.sampling import PERSON
 
 __all__ = ["FUSION_METHODS", "FusedDetections", "FusedDetector", "FusedOutput",
-           "MissingSensorError", "build_fusion_head", "detections_from_output"]
+           "MissingSensorError", "build_fusion_head", "detections_from_output",
+           "frame_context", "gate_input_of"]
 
 FUSION_METHODS = ("mode", "late", "average", "switching")
 
@@ -95,20 +96,47 @@ class FusedDetections:
 
 
 def build_fusion_head(method: str, arch: str, num_experts: int, feature_channels: int,
-                      pool_size: int = 6) -> nn.Module | None:
-    """The trainable part of a fusion method: the paper's gate for ``arch`` (mode,
-    switching), the late-fusion classifier (late), or None (average)."""
+                      pool_size: int = 6, gate_input: str = "regions") -> nn.Module | None:
+    """The trainable part of a fusion method: the gate for ``arch`` reading ``gate_input``
+    (mode, switching; ``"regions"`` is the paper's), the late-fusion classifier (late), or
+    None (average)."""
     if method not in FUSION_METHODS:
         raise AdafuseError(f"unknown fusion method {method!r}; choose one of "
                            + ", ".join(FUSION_METHODS))
     if num_experts < 2:
         raise AdafuseError(f"fusion needs at least 2 experts, got {num_experts}")
     if method in ("mode", "switching"):
-        return build_gate(arch, num_experts, feature_channels, pool_size)
+        try:
+            return build_gate(arch, num_experts, feature_channels, pool_size, gate_input)
+        except ValueError as exc:
+            raise AdafuseError(str(exc)) from None
+    if gate_input != "regions":
+        raise AdafuseError(f"gate input {gate_input!r} is for a gate (mode, switching), "
+                           f"not {method}")
     if method == "late":
         return LateFusionHead(num_experts=num_experts, feature_channels=feature_channels,
                               pool_size=pool_size)
     return None
+
+
+def gate_input_of(head: nn.Module | None) -> str:
+    """What a fusion head reads: ``"regions+frame"`` for a gate with frame context, else
+    ``"regions"``."""
+    return "regions+frame" if getattr(head, "frame_context", False) else "regions"
+
+
+def frame_context(outputs: Sequence[ExpertOutput], image_index: Tensor, mask: Tensor
+                  ) -> list[Tensor]:
+    """Each expert's frame context per row: M tensors (N, C), row n the frame features of
+    image ``image_index[n]``, zeros where ``mask`` (N, M) marks the expert missing."""
+    context = []
+    for k, o in enumerate(outputs):
+        if o.frame_features is None:
+            raise ValueError("the gate reads the experts' frame context, but an expert output "
+                             "has no frame_features")
+        context.append(o.frame_features[image_index] * mask[:, k].to(o.frame_features.dtype)
+                       .view(-1, 1))
+    return context
 
 
 class FusedDetector(nn.Module):
@@ -188,9 +216,9 @@ class FusedDetector(nn.Module):
 
     @staticmethod
     def _head_inputs(outputs: Sequence[ExpertOutput], mask: Tensor, present: Tensor | None
-                     ) -> tuple[list[Tensor], Tensor | None]:
-        """The fusion head's input maps, one (N, C, P, P) tensor per expert, and the row of
-        each region in them (None: row r is region r).
+                     ) -> tuple[list[Tensor], Tensor | None, Tensor]:
+        """The fusion head's input maps, one (N, C, P, P) tensor per expert, the row of
+        each region in them (None: row r is region r) and the image of each row (N,).
 
         When every expert keeps its maps per distinct RoI (eval mode on many windows) the
         experts pooled the same windows, so their ``feature_rows`` agree and the head needs
@@ -198,6 +226,9 @@ class FusedDetector(nn.Module):
         A missing sensor's maps are zeros, as in stage-2 sensor dropout.
         """
         rows = outputs[0].feature_rows
+        counts = torch.tensor(outputs[0].regions_per_image, device=mask.device)
+        region_image = torch.repeat_interleave(torch.arange(len(counts), device=mask.device),
+                                               counts)
         shared = (rows is not None and (present is None or present.dim() == 1)
                   and all(o.feature_rows is not None and torch.equal(o.feature_rows, rows)
                           for o in outputs[1:]))
@@ -207,10 +238,13 @@ class FusedDetector(nn.Module):
             if not bool(mask.all()):
                 # present is per frame here, so the mask is the same on every row.
                 features = [f * mask[0, k].to(f.dtype) for k, f in enumerate(features)]
-            return features, rows
+            # A distinct RoI belongs to one image (the RoIs carry their batch index).
+            distinct_image = torch.zeros(len(distinct), dtype=torch.int64, device=mask.device)
+            distinct_image[rows] = region_image
+            return features, rows, distinct_image
         features = [o.features * mask[:, k].to(o.features.dtype).view(-1, 1, 1, 1)
                     for k, o in enumerate(outputs)]
-        return features, None
+        return features, None, region_image
 
     def fuse(self, outputs: Sequence[ExpertOutput], proposals: Sequence[Tensor],
              present: Tensor | None = None) -> FusedOutput:
@@ -225,10 +259,15 @@ class FusedDetector(nn.Module):
                 else present.to(device=probs.device, dtype=torch.bool).expand(r, m))
         if not bool(mask.any(dim=1).all()):
             raise MissingSensorError("every sensor is missing for some frame: nothing to fuse")
-        features, rows = self._head_inputs(outputs, mask, present)
+        features, rows, row_image = self._head_inputs(outputs, mask, present)
         gate_logits = late_logits = None
         if self.method in ("mode", "switching"):
-            gate_logits = self.fusion_head(features)
+            if self.fusion_head.frame_context:
+                row_mask = mask[0].expand(len(row_image), m) if rows is not None else mask
+                gate_logits = self.fusion_head(
+                    features, context=frame_context(outputs, row_image, row_mask))
+            else:
+                gate_logits = self.fusion_head(features)
             gate_logits = gate_logits if rows is None else gate_logits[rows]
             weights = gate_weights(gate_logits, mask)
             if self.method == "switching":

@@ -118,7 +118,8 @@ def load_fusion_head(run_dir: str | Path, cfg: dict[str, Any], runs: list[Expert
                            "experts")
     method = str(cfg["method"])
     c, p, _ = runs[0].model.feature_shape
-    head = build_fusion_head(method, runs[0].config.arch, len(runs), c, p)
+    head = build_fusion_head(method, runs[0].config.arch, len(runs), c, p,
+                             str(cfg.get("gate_input", "regions")))
     if head is None:
         return None
     weights = run_dir / WEIGHTS_NAME

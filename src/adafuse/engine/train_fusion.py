@@ -43,7 +43,7 @@ from adafuse.core.errors import AdafuseError
 from adafuse.data.flow import FlowSettings
 from adafuse.data.loader import load_dataset_index
 from adafuse.data.multimodal import MultiModalBatch, MultiModalDataset, collate_multimodal
-from adafuse.detector import FUSION_METHODS, FusedDetector, build_fusion_head
+from adafuse.detector import FUSION_METHODS, FusedDetector, build_fusion_head, frame_context
 from adafuse.engine.checkpoint import save_weights, tensor_digest
 from adafuse.engine.common import run_distributed, write_json
 from adafuse.engine.experts_io import (
@@ -63,7 +63,7 @@ from adafuse.engine.trainer import (
     check_ranks_agree,
     restore_checkpoint,
 )
-from adafuse.fusion import gate_weights, mixture_nll
+from adafuse.fusion import GATE_INPUTS, gate_weights, mixture_nll
 from adafuse.ops import RegionSampler, SlidingWindowProposals
 
 __all__ = ["LOG_FIELDS", "TRAIN_SPLITS", "TrainFusionConfig", "TrainFusionResult",
@@ -99,6 +99,9 @@ class TrainFusionConfig:
     # "train+val" / "train" (more worlds, for heads that learn a classifier of their own, such
     # as late fusion, where the small val split is what limits them; docs/results.md).
     train_split: str = "val"
+    # What the gate reads (adafuse.fusion.GATE_INPUTS): "regions", the paper's gate, or
+    # "regions+frame", each expert's frame context too (CifarNet experts).
+    gate_input: str = "regions"
     box_source: str = "gated"
     seed: int = 0
     device: str = "auto"
@@ -146,6 +149,10 @@ def build_fusion_config(**settings: Any) -> TrainFusionConfig:
         (0 <= cfg.sensor_dropout <= 1, "--sensor-dropout must be in [0, 1]"),
         (cfg.train_split in TRAIN_SPLITS,
          f"--train-split must be one of {', '.join(TRAIN_SPLITS)}, got {cfg.train_split!r}"),
+        (cfg.gate_input in GATE_INPUTS,
+         f"--gate-input must be one of {', '.join(GATE_INPUTS)}, got {cfg.gate_input!r}"),
+        (cfg.gate_input == "regions" or cfg.method in ("mode", "switching"),
+         f"--gate-input {cfg.gate_input} is for a gate (mode, switching), not {cfg.method}"),
         (cfg.images_per_batch >= 1, "--images-per-batch must be >= 1"),
         (cfg.regions_per_image >= 1, "--regions-per-image must be >= 1"),
         (0 <= cfg.hard_negative_fraction <= 1, "--hard-negative-fraction must be in [0, 1]"),
@@ -161,13 +168,15 @@ def build_fusion_config(**settings: Any) -> TrainFusionConfig:
 
 
 def build_fused_detector(method: str, runs: list[ExpertRun], box_source: str = "gated",
-                         fusion_head: nn.Module | None = None) -> FusedDetector:
-    """A `FusedDetector` over loaded expert runs with a fresh (or the given) fusion head."""
+                         fusion_head: nn.Module | None = None, gate_input: str = "regions"
+                         ) -> FusedDetector:
+    """A `FusedDetector` over loaded expert runs with a fresh fusion head reading
+    ``gate_input`` (or the given head)."""
     check_compatible(runs)
     experts = [r.model for r in runs]
     c, p, _ = experts[0].feature_shape
     head = fusion_head if fusion_head is not None else build_fusion_head(
-        method, runs[0].config.arch, len(runs), c, p)
+        method, runs[0].config.arch, len(runs), c, p, gate_input)
     return FusedDetector(experts=experts, modalities=[r.modality for r in runs], method=method,
                          fusion_head=head, box_source=box_source)
 
@@ -231,7 +240,13 @@ def fusion_training_step(
         loss = nn.functional.cross_entropy(head(features), y)
         mean_w = None
     else:
-        w = gate_weights(head(features), mask)
+        if detector.fusion_head.frame_context:
+            counts = torch.tensor(outs[0].regions_per_image, device=device)
+            image = torch.repeat_interleave(torch.arange(len(counts), device=device), counts)
+            logits = head(features, context=frame_context(outs, image, mask))
+        else:
+            logits = head(features)
+        w = gate_weights(logits, mask)
         probs = torch.stack([o.class_probs for o in outs], dim=1)
         loss = mixture_nll(w, probs, y)
         mean_w = w.detach().mean(dim=0)
@@ -289,7 +304,8 @@ def _train(cfg: TrainFusionConfig, resume: bool, device: torch.device, rank: int
         raise AdafuseError(f"{run_dir}: already holds a run; pass --resume to continue it or "
                            "choose another --out")
     runs = [load_expert_run(r) for r in cfg.experts]
-    detector = build_fused_detector(cfg.method, runs, cfg.box_source)
+    detector = build_fused_detector(cfg.method, runs, cfg.box_source,
+                                    gate_input=cfg.gate_input)
     if cfg.box_source != "gated" and cfg.box_source not in detector.modalities:
         raise AdafuseError(f"--box-source {cfg.box_source!r} is not one of the experts' "
                            f"modalities {', '.join(detector.modalities)}")

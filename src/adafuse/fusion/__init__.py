@@ -3,7 +3,7 @@
 Imports models' outputs (tensors) only; never data code.
 """
 
-from .gating import GATES, CifarNetGate, GoogLeNetGate, build_gate
+from .gating import GATE_INPUTS, GATES, CifarNetGate, GoogLeNetGate, build_gate
 from .late import LateFusionHead
 from .mixture import (
     average_probs,
@@ -15,6 +15,7 @@ from .mixture import (
 
 __all__ = [
     "GATES",
+    "GATE_INPUTS",
     "CifarNetGate",
     "GoogLeNetGate",
     "LateFusionHead",

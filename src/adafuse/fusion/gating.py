@@ -4,6 +4,12 @@ The input r(x) is the concatenation along channels of the M experts' per-region 
 (R, C, P, P) (CifarNet experts: RoI-pooled conv3 maps, C = 64; GoogLeNet-xxs: the 1x1/128 conv
 maps after RoI pooling, C = 128; P = 6). The output is (R, M) logits xi; `mixture.gate_weights`
 turns them into g = softmax(xi).
+
+Gate inputs (`GATE_INPUTS`): ``"regions"`` is the paper's gate, which sees the region alone;
+``"regions+frame"`` also gives the CifarNet gate each expert's frame context, the mean of its
+whole backbone feature map (C values per expert and image, the same for every region of the
+frame): how dark, blurred or sunlit the frame looks to each sensor, which a region's own
+window does not always show.
 """
 
 from __future__ import annotations
@@ -13,8 +19,10 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-__all__ = ["GATES", "CifarNetGate", "GoogLeNetGate", "build_gate", "concat_features",
-           "region_mlp"]
+__all__ = ["GATES", "GATE_INPUTS", "CifarNetGate", "GoogLeNetGate", "build_gate",
+           "concat_features", "region_mlp"]
+
+GATE_INPUTS = ("regions", "regions+frame")
 
 
 def concat_features(features: Sequence[Tensor], present: Tensor | None = None) -> Tensor:
@@ -39,25 +47,44 @@ def region_mlp(in_features: int, hidden: int, out_features: int) -> nn.Sequentia
 class CifarNetGate(nn.Module):
     """The paper's gate for CifarNet experts: flatten -> FC ``hidden`` + ReLU -> FC M.
 
+    With ``frame_context`` the first layer also reads each expert's frame context (M blocks
+    of C values after the M*C*P*P region values), so the gate can tell the frame's conditions
+    from the window's content.
+
     Args:
         num_experts: M.
         feature_channels: C of each expert's maps (64 for CifarNet).
         pool_size: P (6).
         hidden: width of the hidden layer (64 in the paper).
+        frame_context: whether `forward` takes the experts' frame context.
     """
 
     def __init__(self, *, num_experts: int, feature_channels: int = 64, pool_size: int = 6,
-                 hidden: int = 64) -> None:
+                 hidden: int = 64, frame_context: bool = False) -> None:
         super().__init__()
         if num_experts < 2:
             raise ValueError(f"a gate needs at least 2 experts, got {num_experts}")
         self.num_experts = num_experts
-        self.layers = region_mlp(num_experts * feature_channels * pool_size**2, hidden,
-                                 num_experts)
+        self.frame_context = bool(frame_context)
+        in_features = num_experts * feature_channels * pool_size**2
+        if self.frame_context:
+            in_features += num_experts * feature_channels
+        self.layers = region_mlp(in_features, hidden, num_experts)
 
-    def forward(self, features: Sequence[Tensor], present: Tensor | None = None) -> Tensor:
-        """M tensors (R, C, P, P) -> (R, M) gate logits."""
-        return self.layers(concat_features(features, present))
+    def forward(self, features: Sequence[Tensor], present: Tensor | None = None,
+                context: Sequence[Tensor] | None = None) -> Tensor:
+        """M tensors (R, C, P, P) [and with ``frame_context`` M tensors (R, C), each region's
+        frame context per expert] -> (R, M) gate logits. ``present`` zeroes missing experts'
+        blocks of both."""
+        x = concat_features(features, present).flatten(1)
+        if self.frame_context:
+            if context is None or len(context) != self.num_experts:
+                raise ValueError(f"this gate reads the frame context of its {self.num_experts} "
+                                 "experts; pass context (one (R, C) tensor per expert)")
+            x = torch.cat([x, concat_features(context, present)], dim=1)
+        elif context is not None:
+            raise ValueError("this gate (the paper's) reads regions only; context given")
+        return self.layers(x)
 
 
 class GoogLeNetGate(nn.Module):
@@ -89,8 +116,13 @@ class GoogLeNetGate(nn.Module):
             nn.Linear(hidden, num_experts),
         )
 
-    def forward(self, features: Sequence[Tensor], present: Tensor | None = None) -> Tensor:
+    frame_context = False
+
+    def forward(self, features: Sequence[Tensor], present: Tensor | None = None,
+                context: Sequence[Tensor] | None = None) -> Tensor:
         """M tensors (R, C, P, P) -> (R, M) gate logits."""
+        if context is not None:
+            raise ValueError("the GoogLeNet-xxs gate reads regions only; context given")
         return self.layers(concat_features(features, present))
 
 
@@ -100,11 +132,22 @@ GATES: dict[str, type[nn.Module]] = {"cifarnet": CifarNetGate, "cifarnet-bn": Ci
                                      "googlenet-xxs": GoogLeNetGate}
 
 
-def build_gate(arch: str, num_experts: int, feature_channels: int, pool_size: int = 6
-               ) -> nn.Module:
-    """The paper's gate for experts of architecture ``arch``."""
+def build_gate(arch: str, num_experts: int, feature_channels: int, pool_size: int = 6,
+               gate_input: str = "regions") -> nn.Module:
+    """The gate for experts of architecture ``arch`` reading ``gate_input`` (one of
+    `GATE_INPUTS`; ``"regions"`` is the paper's gate)."""
     if arch not in GATES:
         raise ValueError(f"unknown expert architecture {arch!r} for a gate; choose one of "
                          + ", ".join(repr(k) for k in GATES))
-    return GATES[arch](num_experts=num_experts, feature_channels=feature_channels,
-                       pool_size=pool_size)
+    if gate_input not in GATE_INPUTS:
+        raise ValueError(f"unknown gate input {gate_input!r}; choose one of "
+                         + ", ".join(repr(k) for k in GATE_INPUTS))
+    gate = GATES[arch]
+    if gate_input == "regions":
+        return gate(num_experts=num_experts, feature_channels=feature_channels,
+                    pool_size=pool_size)
+    if gate is not CifarNetGate:
+        raise ValueError(f"gate input {gate_input!r} is built for CifarNet experts only, "
+                         f"not {arch!r}")
+    return gate(num_experts=num_experts, feature_channels=feature_channels,
+                pool_size=pool_size, frame_context=True)

@@ -46,6 +46,10 @@ class ExpertOutput:
         class_probs: (R, 2) softmax of the logits; column 1 is the person probability.
         box_deltas: (R, 8) class-specific `BoxCoder` deltas, columns 4:8 for person.
         regions_per_image: number of regions of each image (sums to R), to split the rows.
+        feature_rows: (R,) the row of ``distinct_features`` of each region, or None (row r
+            is region r).
+        frame_features: (B, C) the mean of each image's whole backbone feature map (the
+            frame context a gate may read), or None where it was not computed.
     """
 
     distinct_features: Tensor
@@ -53,7 +57,8 @@ class ExpertOutput:
     class_probs: Tensor
     box_deltas: Tensor
     regions_per_image: tuple[int, ...]
-    feature_rows: Tensor | None = None  # (R,) row of distinct_features for each region
+    feature_rows: Tensor | None = None
+    frame_features: Tensor | None = None
 
     @property
     def features(self) -> Tensor:
@@ -76,7 +81,7 @@ class ExpertOutput:
             else self.distinct_features[keep],
             class_logits=self.class_logits[keep], class_probs=self.class_probs[keep],
             box_deltas=self.box_deltas[keep], regions_per_image=(int(keep.sum()),),
-            feature_rows=rows)
+            feature_rows=rows, frame_features=self.frame_features)
 
 
 class FastRCNNExpert(nn.Module):
@@ -150,6 +155,9 @@ class FastRCNNExpert(nn.Module):
             class_probs=torch.softmax(out.class_logits, dim=1),
             box_deltas=out.box_deltas,
             regions_per_image=tuple(int(p.shape[0]) for p in proposals),
+            # Zero padding of smaller images in a batch counts in the mean; every frame of a
+            # dataset has one size, so within one dataset it is the same for all.
+            frame_features=feature_map.mean(dim=(2, 3)),
         )
 
     @torch.no_grad()
