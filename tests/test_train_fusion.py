@@ -14,7 +14,11 @@ from adafuse.core.errors import AdafuseError
 from adafuse.engine.checkpoint import load_weights
 from adafuse.engine.evaluate import evaluate_runs, parse_sensor_drop
 from adafuse.engine.train_expert import build_train_config, train_expert
-from adafuse.engine.train_fusion import build_fusion_config, train_fusion
+from adafuse.engine.train_fusion import (
+    build_fusion_config,
+    build_fusion_optimizer,
+    train_fusion,
+)
 
 
 @pytest.fixture(scope="module")
@@ -70,6 +74,24 @@ def test_a_frame_context_gate_trains_and_evaluates_from_its_config(experts, tmp_
         _cfg(data, runs, tmp_path / "x", method="late", gate_input="regions+frame")
     with pytest.raises(AdafuseError, match="--gate-input"):
         _cfg(data, runs, tmp_path / "x", gate_input="everything")
+
+
+def test_the_stage_2_optimizer_is_the_configs(experts, tmp_path):
+    data, runs = experts
+    head = torch.nn.Sequential(torch.nn.Linear(4, 3), torch.nn.ReLU(), torch.nn.Linear(3, 2))
+    sgd = build_fusion_optimizer(head, _cfg(data, runs, tmp_path / "a"))
+    assert isinstance(sgd, torch.optim.SGD) and sgd.defaults["weight_decay"] == 0.0005
+    adamw = build_fusion_optimizer(head, _cfg(data, runs, tmp_path / "b", optimizer="adamw",
+                                              weight_decay=0.05, momentum=0.8))
+    assert isinstance(adamw, torch.optim.AdamW) and adamw.defaults["betas"] == (0.8, 0.999)
+    # Decay on the weights, none on the biases.
+    assert [(len(g["params"]), g["weight_decay"]) for g in adamw.param_groups] == [(2, 0.05),
+                                                                                   (2, 0.0)]
+    res = train_fusion(_cfg(data, runs, tmp_path / "c", optimizer="adamw"))
+    assert res.step == 4
+    assert json.loads((tmp_path / "c" / "config.json").read_text())["optimizer"] == "adamw"
+    with pytest.raises(AdafuseError, match="--optimizer"):
+        _cfg(data, runs, tmp_path / "d", optimizer="adam")
 
 
 def test_resume_equals_uninterrupted(experts, tmp_path):

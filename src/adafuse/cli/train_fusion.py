@@ -9,7 +9,7 @@ from .common import HelpFormatter, add_run_options, positive_float, positive_int
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from adafuse.detector import FUSION_METHODS
-    from adafuse.engine.train_fusion import TRAIN_SPLITS
+    from adafuse.engine.train_fusion import OPTIMIZERS, TRAIN_SPLITS
     from adafuse.fusion import GATE_INPUTS
 
     p = sub.add_parser(
@@ -34,8 +34,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, metavar="RUN_DIR", help="output folder of the run")
     p.add_argument("--iters", type=positive_int, default=2500,
                    help="training steps (the paper: 2500-10000; average: none)")
+    p.add_argument("--optimizer", default="sgd", choices=OPTIMIZERS,
+                   help="sgd (the paper's) or adamw (decoupled weight decay, none on biases)")
     p.add_argument("--lr", type=positive_float, default=0.001, help="learning rate")
-    p.add_argument("--momentum", type=float, default=0.9, help="SGD momentum")
+    p.add_argument("--momentum", type=float, default=0.9,
+                   help="SGD momentum (AdamW: beta1)")
     p.add_argument("--weight-decay", type=float, default=0.0005, help="weight decay")
     p.add_argument("--lr-step", type=positive_int, default=100000,
                    help="steps between learning-rate drops")
@@ -74,7 +77,8 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = build_fusion_config(
         data=args.data, method=args.method, experts=args.experts, out=args.out,
-        iters=args.iters, lr=args.lr, momentum=args.momentum, weight_decay=args.weight_decay,
+        iters=args.iters, optimizer=args.optimizer, lr=args.lr, momentum=args.momentum,
+        weight_decay=args.weight_decay,
         lr_step=args.lr_step, lr_gamma=args.lr_gamma, relu_dropout=args.relu_dropout,
         fc_dropout=args.fc_dropout, sensor_dropout=args.sensor_dropout,
         train_split=args.train_split, gate_input=args.gate_input, box_source=args.box_source,

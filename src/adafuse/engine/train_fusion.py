@@ -66,13 +66,15 @@ from adafuse.engine.trainer import (
 from adafuse.fusion import GATE_INPUTS, gate_weights, mixture_nll
 from adafuse.ops import RegionSampler, SlidingWindowProposals
 
-__all__ = ["LOG_FIELDS", "TRAIN_SPLITS", "TrainFusionConfig", "TrainFusionResult",
-           "build_fusion_config", "build_fused_detector", "flow_settings_for", "frames_report",
-           "fusion_training_step", "mean_weights_by_condition", "train_fusion"]
+__all__ = ["LOG_FIELDS", "OPTIMIZERS", "TRAIN_SPLITS", "TrainFusionConfig", "TrainFusionResult",
+           "build_fusion_config", "build_fused_detector", "build_fusion_optimizer",
+           "flow_settings_for", "frames_report", "fusion_training_step",
+           "mean_weights_by_condition", "train_fusion"]
 
 LOG_FIELDS = ("step", "epoch", "lr", "loss", "fg_fraction", "mean_gate_weights",
               "images_per_s", "val_ap")
 TRAIN_SPLITS = ("val", "train+val", "train")
+OPTIMIZERS = ("sgd", "adamw")
 _RESUMABLE_KEYS = {"iters", "val_every", "checkpoint_every", "log_every", "workers", "device",
                    "progress", "test_eval", "max_eval_images"}
 
@@ -87,6 +89,9 @@ class TrainFusionConfig:
     experts: tuple[str, ...]
     out: str
     iters: int = 2500
+    # "sgd" (the paper's solver) or "adamw" (decoupled weight decay on weights, none on
+    # biases; ``momentum`` is its beta1).
+    optimizer: str = "sgd"
     lr: float = 0.001
     momentum: float = 0.9
     weight_decay: float = 0.0005
@@ -139,6 +144,8 @@ def build_fusion_config(**settings: Any) -> TrainFusionConfig:
          f"--method must be one of {', '.join(FUSION_METHODS)}, got {cfg.method!r}"),
         (len(cfg.experts) >= 2, f"--experts needs at least 2 expert runs, got {len(cfg.experts)}"),
         (cfg.iters >= (0 if cfg.method == "average" else 1), "--iters must be >= 1"),
+        (cfg.optimizer in OPTIMIZERS,
+         f"--optimizer must be one of {', '.join(OPTIMIZERS)}, got {cfg.optimizer!r}"),
         (cfg.lr > 0, "--lr must be positive"),
         (0 <= cfg.momentum < 1, "--momentum must be in [0, 1)"),
         (cfg.weight_decay >= 0, "--weight-decay must be >= 0"),
@@ -165,6 +172,18 @@ def build_fusion_config(**settings: Any) -> TrainFusionConfig:
         if not ok:
             raise AdafuseError(message)
     return cfg
+
+
+def build_fusion_optimizer(head: nn.Module, cfg: TrainFusionConfig) -> torch.optim.Optimizer:
+    """SGD with momentum and L2 weight decay on every parameter (the paper's), or AdamW
+    with decoupled weight decay on the weights and none on the biases."""
+    params = list(head.parameters())
+    if cfg.optimizer == "sgd":
+        return torch.optim.SGD(params, lr=cfg.lr, momentum=cfg.momentum,
+                               weight_decay=cfg.weight_decay)
+    groups = [{"params": [p for p in params if p.ndim > 1], "weight_decay": cfg.weight_decay},
+              {"params": [p for p in params if p.ndim <= 1], "weight_decay": 0.0}]
+    return torch.optim.AdamW(groups, lr=cfg.lr, betas=(cfg.momentum, 0.999))
 
 
 def build_fused_detector(method: str, runs: list[ExpertRun], box_source: str = "gated",
@@ -338,9 +357,7 @@ def _train(cfg: TrainFusionConfig, resume: bool, device: torch.device, rank: int
         for mod in head.modules():
             if hasattr(mod, "reset_parameters"):
                 mod.reset_parameters()
-    params = list(head.parameters()) if head is not None else []
-    optimizer = (torch.optim.SGD(params, lr=cfg.lr, momentum=cfg.momentum,
-                                 weight_decay=cfg.weight_decay) if params else None)
+    optimizer = build_fusion_optimizer(head, cfg) if head is not None else None
     scheduler = (torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.lr_step,
                                                  gamma=cfg.lr_gamma) if optimizer else None)
     start = 0
