@@ -33,6 +33,8 @@ VARIANTS: dict[str, list[str]] = {
     "64-regions": ["--recipe", "default", "--regions-per-image", "64"],
     "no-hard-negatives": ["--recipe", "default", "--hard-negative-fraction", "0"],
     "no-augmentation": ["--recipe", "default", "--no-augment"],
+    # The default with one part added: RoI Align instead of RoI max pooling.
+    "roi-align": ["--recipe", "default", "--arch", "cifarnet-bn-align"],
 }
 
 

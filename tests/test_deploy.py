@@ -243,6 +243,19 @@ def test_a_frame_context_gate_takes_the_fast_path_and_equals_the_evaluation(tiny
         flat.context_weight = kept
 
 
+def test_roi_align_models_run_the_evaluations_path(tiny_data):
+    model = random_model(method="mode", seed=1, arch="cifarnet-bn-align")
+    det = Detector(model=model, color_order="bgr")
+    assert not det.fast and det._pool is None
+    ds = MultiModalDataset(root=tiny_data, split="test", modalities=["rgb", "depth"])
+    res = detect_all(ds, model.proposals.build(ds[0].size[0]), fused={"f": det.fused},
+                     device=torch.device("cpu"))
+    for rec, frame in zip(ds.images, res["f"].frames, strict=True):
+        a = det(*read_frame(tiny_data, rec))
+        np.testing.assert_allclose(a.scores, frame.result.det_scores, atol=1e-5)
+        np.testing.assert_allclose(a.weights, frame.det_weights, atol=1e-5)
+
+
 def test_fast_path_equals_the_evaluation_without_a_sensor(tiny_data):
     model = random_model(method="mode")
     fast = Detector(model=model, color_order="bgr")

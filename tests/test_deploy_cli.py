@@ -157,7 +157,8 @@ def test_the_export_graph_computes_what_the_detector_does(method, gate_input):
 
 @pytest.mark.parametrize("arch,gate_input", [("cifarnet", "regions"),
                                              ("cifarnet-bn", "regions"),
-                                             ("cifarnet-bn", "regions+frame")])
+                                             ("cifarnet-bn", "regions+frame"),
+                                             ("cifarnet-bn-align", "regions")])
 def test_onnx_export_matches_pytorch_in_onnxruntime(tmp_path, capsys, arch, gate_input):
     pytest.importorskip("onnx")
     ort = pytest.importorskip("onnxruntime")
@@ -176,7 +177,8 @@ def test_onnx_export_matches_pytorch_in_onnxruntime(tmp_path, capsys, arch, gate
     import onnx
 
     graph = onnx.load(str(path)).graph
-    assert any(n.op_type == "MaxRoiPool" for n in graph.node)
+    pool = "RoiAlign" if arch.endswith("-align") else "MaxRoiPool"
+    assert any(n.op_type == pool for n in graph.node)
     net = ExportableDetector(model=load_model(shipped))
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     # Another frame size and region count than the traced ones, and a missing sensor.

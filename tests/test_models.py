@@ -128,7 +128,8 @@ def _proposals(h: int, w: int, n: int, seed: int) -> torch.Tensor:
 
 @pytest.mark.parametrize(
     ("arch", "feature_shape"),
-    [("cifarnet", (64, 6, 6)), ("cifarnet-bn", (64, 6, 6)), ("googlenet-xxs", (128, 6, 6))]
+    [("cifarnet", (64, 6, 6)), ("cifarnet-bn", (64, 6, 6)), ("cifarnet-bn-align", (64, 6, 6)),
+     ("googlenet-xxs", (128, 6, 6))]
 )
 @pytest.mark.parametrize("in_channels", [3, 6])
 def test_expert_outputs(arch, feature_shape, in_channels):
@@ -205,6 +206,61 @@ def test_distinct_roi_path_gives_the_same_numbers(arch):
                                atol=0)
 
 
+def _bilinear(fmap: torch.Tensor, y: float, x: float) -> torch.Tensor:
+    """(C, H, W) map sampled at (y, x) the way RoI Align does: clamped to the map, zero more
+    than one cell outside it."""
+    h, w = fmap.shape[1:]
+    if y < -1 or y > h or x < -1 or x > w:
+        return torch.zeros(fmap.shape[0], dtype=fmap.dtype)
+    y, x = min(max(y, 0.0), h - 1), min(max(x, 0.0), w - 1)
+    y0, x0 = int(y), int(x)
+    y1, x1 = min(y0 + 1, h - 1), min(x0 + 1, w - 1)
+    ly, lx = y - y0, x - x0
+    return ((1 - ly) * (1 - lx) * fmap[:, y0, x0] + (1 - ly) * lx * fmap[:, y0, x1]
+            + ly * (1 - lx) * fmap[:, y1, x0] + ly * lx * fmap[:, y1, x1])
+
+
+def test_roi_align_pools_like_a_slow_reference():
+    """Each of the 6x6 bins is the mean of 2x2 bilinear samples at the box's exact, half-pixel
+    aligned coordinates (Mask R-CNN's RoI Align)."""
+    head = FastRCNNHead(3, spatial_scale=1 / 8, fc_dims=(), pooling="align")
+    g = torch.Generator().manual_seed(0)
+    fmap = torch.randn(2, 3, 12, 16, generator=g, dtype=torch.float64)
+    boxes = [torch.tensor([[5.0, 9.0, 70.0, 90.0]], dtype=torch.float64),
+             torch.tensor([[-6.0, 3.3, 40.7, 120.0], [100.0, 20.0, 127.0, 40.0]],
+                          dtype=torch.float64)]
+    got = head.pool(fmap, boxes)
+    assert got.shape == (3, 3, 6, 6)
+    k = 0
+    for image, per_image in enumerate(boxes):
+        for box in per_image.tolist():
+            x1, y1, x2, y2 = (v / 8 - 0.5 for v in box)
+            bw, bh = (x2 - x1) / 6, (y2 - y1) / 6
+            for i in range(6):
+                for j in range(6):
+                    samples = [_bilinear(fmap[image], y1 + (i + (a + 0.5) / 2) * bh,
+                                         x1 + (j + (b + 0.5) / 2) * bw)
+                               for a in range(2) for b in range(2)]
+                    torch.testing.assert_close(got[k, :, i, j], sum(samples) / 4)
+            k += 1
+    # Sub-cell shifts change RoI Align's maps; RoI max pooling rounds them away.
+    shifted = [b + 2.0 for b in boxes]
+    assert not torch.allclose(head.pool(fmap, shifted), got)
+    maxpool = FastRCNNHead(3, spatial_scale=1 / 8, fc_dims=())
+    assert torch.equal(maxpool.pool(fmap, [boxes[0] + 1.0]), maxpool.pool(fmap, [boxes[0]]))
+    with pytest.raises(ValueError, match="pooling"):
+        FastRCNNHead(3, pooling="average")
+
+
+def test_roi_align_experts_score_every_window_in_eval_mode():
+    model = build_expert("cifarnet-bn-align").eval()
+    assert model.head.pooling == "align"
+    boxes = _proposals(96, 128, 3000, 0)
+    with torch.no_grad():
+        out = model(torch.randn(1, 3, 96, 128), [boxes])
+    assert out.feature_rows is None and out.features.shape == (3000, 64, 6, 6)
+
+
 def test_wrong_input_channels_raise():
     model = build_expert("cifarnet", in_channels=6)
     with pytest.raises(ValueError, match="6"):
@@ -217,12 +273,13 @@ def test_head_scale_must_match_backbone_stride():
 
 
 def test_unknown_architecture_names_the_choices():
-    with pytest.raises(ValueError, match="'cifarnet', 'cifarnet-bn', 'googlenet-xxs'") as err:
+    with pytest.raises(ValueError, match="'cifarnet', 'cifarnet-bn', 'cifarnet-bn-align', "
+                       "'googlenet-xxs'") as err:
         build_expert("resnet")
     assert "resnet" in str(err.value)
     assert isinstance(err.value, UnknownArchitectureError)
     assert isinstance(err.value, AdafuseError)
-    assert set(ARCHITECTURES) == {"cifarnet", "cifarnet-bn", "googlenet-xxs"}
+    assert set(ARCHITECTURES) == {"cifarnet", "cifarnet-bn", "cifarnet-bn-align", "googlenet-xxs"}
 
 
 def test_detect_limits_and_nms():

@@ -12,6 +12,7 @@ from adafuse.cli import main as cli_main
 from adafuse.core.errors import AdafuseError
 from adafuse.data.loader import DetectionDataset, collate_samples
 from adafuse.engine.checkpoint import load_checkpoint, load_weights, save_checkpoint
+from adafuse.engine.experts_io import load_expert_run
 from adafuse.engine.metrics import (
     ImageResult,
     average_precision,
@@ -369,3 +370,13 @@ def test_cli_no_augment_turns_every_part_off(tiny_data, tmp_path, capsys):
                    "cifarnet", "--out", str(tmp_path / "bad"), "--flip", "2"])
     assert rc != 0
     assert "flip_probability must be in [0, 1]" in capsys.readouterr().err
+
+
+def test_a_roi_align_expert_trains_and_reloads_with_its_pooling(tiny_data, tmp_path):
+    cfg = _cfg(tiny_data, tmp_path / "align", recipe="default", arch="cifarnet-bn-align",
+               iters=2, images_per_batch=1, regions_per_image=16)
+    train_expert(cfg)
+    saved = json.loads((tmp_path / "align" / "config.json").read_text())
+    assert saved["arch"] == "cifarnet-bn-align" and saved["optimizer"] == "adamw"
+    run = load_expert_run(tmp_path / "align")
+    assert run.model.head.pooling == "align"

@@ -35,6 +35,10 @@ quantities, computed with less work and fewer synchronisation points:
   threshold, and the heads and the gate's first layer read the pooled maps in their
   gathered layout (`adafuse.deploy.regions`).
 
+The fast path covers RoI max pooling (every shipped model). Experts with RoI Align
+(``cifarnet-bn-align``) sample each window at its exact coordinates, so windows do not share
+pooled maps and there is no table to look up: they run the evaluation's path.
+
 Pooling is exact; the sums are in another order, so scores agree with the evaluation's to
 float32 rounding (~1e-7). NMS then sometimes breaks a near-tie between two overlapping
 windows (often two windows over the same feature cells) the other way, so a frame's list
@@ -194,7 +198,8 @@ class Detector:
         device: ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or ``"auto"``.
         score_threshold: regions at or below this fused probability are dropped (0.05).
         nms_threshold: NMS IoU (0.3); max_detections: at most this many per frame (100).
-        fast: the fast region path (see the module docstring) or the evaluation's.
+        fast: the fast region path (see the module docstring) or the evaluation's (always
+            the evaluation's for RoI Align experts).
         color_order: ``"rgb"`` or ``"bgr"`` (OpenCV) for RGB frames.
         depth_unit: ``"mm"`` (the dataset's 16-bit PNGs) or ``"m"`` for depth frames.
         expert_threads: threads running the experts side by side in the fast path, each
@@ -221,13 +226,14 @@ class Detector:
         self.score_threshold = float(score_threshold)
         self.nms_threshold = float(nms_threshold)
         self.max_detections = int(max_detections)
-        self.fast = bool(fast)
         self.experts = [e.to(self.device).eval() for e in model.experts]
+        # The fast path's pooling tables are RoI max pooling's (see the module docstring).
+        self.fast = bool(fast) and all(e.head.pooling == "max" for e in self.experts)
         # The fast path's backbones: copies with channels-last weights. With them oneDNN
         # picks its channels-last kernels for any input layout (4x faster for CifarNet at
         # 640x480, same arithmetic up to float rounding); the model itself is untouched.
         self._backbones = [copy.deepcopy(e.backbone).to(memory_format=torch.channels_last)
-                           for e in self.experts] if fast else []
+                           for e in self.experts] if self.fast else []
         self.fused = model.fused_detector().to(self.device).eval() if model.is_fused else None
         self.encoder = FrameEncoder(modalities=model.modalities, scale=model.scale,
                                     flow=model.flow, color_order=color_order,

@@ -17,8 +17,8 @@ outside the graph, as the sidecar JSON written next to the ``.onnx`` file says: 
 few lines with any NMS (e.g. ``torchvision.ops.nms`` or OpenCV's ``dnn.NMSBoxes``).
 
 It is exported with PyTorch's TorchScript-based exporter (``dynamo=False``): RoI max pooling
-becomes ONNX ``MaxRoiPool`` through torchvision's registered symbolic, which the dynamo
-exporter does not translate.
+becomes ONNX ``MaxRoiPool`` (RoI Align ``RoiAlign``) through torchvision's registered
+symbolics, which the dynamo exporter does not translate.
 """
 
 from __future__ import annotations
@@ -32,11 +32,12 @@ from typing import Any
 
 import torch
 from torch import Tensor, nn
-from torchvision.ops import roi_pool
+from torchvision.ops import roi_align, roi_pool
 
 from adafuse.core.errors import AdafuseError
 from adafuse.data.modalities import PIXEL_MEANS_BGR, get_modality
 from adafuse.deploy.zoo import ShippedModel
+from adafuse.models.fast_rcnn import ALIGN_SAMPLING_RATIO
 from adafuse.ops.sampling import PERSON
 
 __all__ = ["DEFAULT_OPSET", "ExportableDetector", "example_inputs", "export_onnx",
@@ -80,9 +81,12 @@ class ExportableDetector(nn.Module):
         e = self.experts[k]
         head = e.head
         fmap = e.backbone(image)
-        batch = torch.zeros_like(rois[:, :1])
-        pooled = roi_pool(fmap, torch.cat([batch, rois], dim=1), head.pool_size,
-                          head.spatial_scale)
+        indexed = torch.cat([torch.zeros_like(rois[:, :1]), rois], dim=1)
+        if head.pooling == "align":
+            pooled = roi_align(fmap, indexed, head.pool_size, head.spatial_scale,
+                               sampling_ratio=ALIGN_SAMPLING_RATIO, aligned=True)
+        else:
+            pooled = roi_pool(fmap, indexed, head.pool_size, head.spatial_scale)
         features = head.conv(pooled)
         hidden = head.fc(features)
         probs = torch.softmax(head.cls_score(hidden), dim=1)

@@ -100,6 +100,8 @@ ARCH_SOLVER_DEFAULTS: dict[str, dict[str, float]] = {
     # Batch normalisation after conv1 makes its input scale irrelevant: no conv1 factor.
     "cifarnet-bn": {"weight_decay": 0.004, "lr_step": 60000, "lr_gamma": 0.1,
                     "first_conv_lr_mult": 1.0},
+    "cifarnet-bn-align": {"weight_decay": 0.004, "lr_step": 60000, "lr_gamma": 0.1,
+                          "first_conv_lr_mult": 1.0},
     "googlenet-xxs": {"weight_decay": 0.0002, "lr_step": 30000, "lr_gamma": 0.96,
                       "first_conv_lr_mult": 1.0},
 }

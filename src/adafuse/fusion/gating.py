@@ -129,6 +129,7 @@ class GoogLeNetGate(nn.Module):
 # The gate that goes with each expert architecture.
 # CifarNet-BN experts give the same (64, 6, 6) maps per region as CifarNet: the same gate.
 GATES: dict[str, type[nn.Module]] = {"cifarnet": CifarNetGate, "cifarnet-bn": CifarNetGate,
+                                     "cifarnet-bn-align": CifarNetGate,
                                      "googlenet-xxs": GoogLeNetGate}
 
 

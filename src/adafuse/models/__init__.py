@@ -9,11 +9,13 @@ from .expert import (
     ExpertOutput,
     FastRCNNExpert,
     UnknownArchitectureError,
+    build_cifarnet_bn_align_expert,
+    build_cifarnet_bn_expert,
     build_cifarnet_expert,
     build_expert,
     build_googlenet_xxs_expert,
 )
-from .fast_rcnn import FastRCNNHead, HeadOutput
+from .fast_rcnn import POOLINGS, FastRCNNHead, HeadOutput
 from .googlenet_xxs import GOOGLENET_XXS_STRIDE, GoogLeNetXXSBackbone, Inception
 from .losses import FastRCNNLoss, fast_rcnn_loss
 
@@ -21,6 +23,7 @@ __all__ = [
     "ARCHITECTURES",
     "CIFARNET_STRIDE",
     "GOOGLENET_XXS_STRIDE",
+    "POOLINGS",
     "CifarNetBNBackbone",
     "CifarNetBackbone",
     "ExpertOutput",
@@ -32,6 +35,8 @@ __all__ = [
     "Inception",
     "UnknownArchitectureError",
     "WithinChannelLRN",
+    "build_cifarnet_bn_align_expert",
+    "build_cifarnet_bn_expert",
     "build_cifarnet_expert",
     "build_expert",
     "build_googlenet_xxs_expert",

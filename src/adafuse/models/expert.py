@@ -25,6 +25,7 @@ __all__ = [
     "ExpertOutput",
     "FastRCNNExpert",
     "UnknownArchitectureError",
+    "build_cifarnet_bn_align_expert",
     "build_cifarnet_bn_expert",
     "build_cifarnet_expert",
     "build_expert",
@@ -225,9 +226,9 @@ class UnknownArchitectureError(AdafuseError, ValueError):
 
 
 def _with_linear_head(backbone: nn.Module, fc_dropout: float, relu_dropout: float,
-                      num_classes: int) -> FastRCNNExpert:
-    """CifarNet's head on ``backbone``: RoI max pool 6x6 at 1 / its stride, dropout, then the
-    class and box layers straight on the pooled maps (no hidden FC layer)."""
+                      num_classes: int, pooling: str = "max") -> FastRCNNExpert:
+    """CifarNet's head on ``backbone``: RoI pool (``pooling``) 6x6 at 1 / its stride, dropout,
+    then the class and box layers straight on the pooled maps (no hidden FC layer)."""
     head = FastRCNNHead(
         backbone.out_channels,
         spatial_scale=1.0 / backbone.stride,
@@ -237,6 +238,7 @@ def _with_linear_head(backbone: nn.Module, fc_dropout: float, relu_dropout: floa
         fc_dropout=fc_dropout,
         relu_dropout=relu_dropout,
         num_classes=num_classes,
+        pooling=pooling,
     )
     return FastRCNNExpert(backbone, head)
 
@@ -270,6 +272,18 @@ def build_cifarnet_bn_expert(
     return _with_linear_head(backbone, fc_dropout, relu_dropout, num_classes)
 
 
+def build_cifarnet_bn_align_expert(
+    in_channels: int = 3,
+    fc_dropout: float = 0.5,
+    relu_dropout: float = 0.0,
+    num_classes: int = 2,
+) -> FastRCNNExpert:
+    """The CifarNet-BN expert with RoI Align 6x6 instead of RoI max pooling (same weights'
+    shapes, same (64, 6, 6) gate input per region)."""
+    backbone = CifarNetBNBackbone(in_channels=in_channels, relu_dropout=relu_dropout)
+    return _with_linear_head(backbone, fc_dropout, relu_dropout, num_classes, pooling="align")
+
+
 def build_googlenet_xxs_expert(
     in_channels: int = 3,
     fc_dropout: float = 0.7,
@@ -295,6 +309,7 @@ def build_googlenet_xxs_expert(
 ARCHITECTURES: dict[str, Callable[..., FastRCNNExpert]] = {
     "cifarnet": build_cifarnet_expert,
     "cifarnet-bn": build_cifarnet_bn_expert,
+    "cifarnet-bn-align": build_cifarnet_bn_align_expert,
     "googlenet-xxs": build_googlenet_xxs_expert,
 }
 

@@ -1,4 +1,9 @@
-"""Fast R-CNN region head: RoI max pooling, per-region layers, class scores and box deltas.
+"""Fast R-CNN region head: RoI pooling, per-region layers, class scores and box deltas.
+
+Pooling (`POOLINGS`): ``"max"`` is Fast R-CNN's quantised RoI max pooling
+(`torchvision.ops.roi_pool`, the paper's); ``"align"`` is Mask R-CNN's RoI Align
+(`torchvision.ops.roi_align`, bilinear samples at exact box coordinates, half-pixel aligned,
+2x2 samples per bin averaged), which does not round boxes onto the feature grid.
 
 Region boxes are (R_i, 4) float ``(x1, y1, x2, y2)`` pixels of the network input, one tensor
 per image. Class index 0 is background, 1 is person; box deltas are class specific, laid out
@@ -13,9 +18,13 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
-from torchvision.ops import roi_pool
+from torchvision.ops import roi_align, roi_pool
 
-__all__ = ["FastRCNNHead", "HeadOutput"]
+__all__ = ["POOLINGS", "FastRCNNHead", "HeadOutput"]
+
+POOLINGS = ("max", "align")
+# RoI Align's bilinear samples per bin side (Mask R-CNN's and torchvision's detection models').
+ALIGN_SAMPLING_RATIO = 2
 
 
 @dataclass
@@ -39,7 +48,7 @@ class HeadOutput:
 
 
 class FastRCNNHead(nn.Module):
-    """RoI max pool -> [conv 1x1 + ReLU] -> (FC + ReLU + dropout)* -> class / box layers.
+    """RoI pool -> [conv 1x1 + ReLU] -> (FC + ReLU + dropout)* -> class / box layers.
 
     Args:
         in_channels: channels of the backbone's feature map.
@@ -53,6 +62,7 @@ class FastRCNNHead(nn.Module):
             0.5 CifarNet, Fast R-CNN's usual value).
         relu_dropout: dropout after the 1x1 conv's ReLU (0 = identity; stage 2 sets 0.1).
         num_classes: 2 (background, person).
+        pooling: ``"max"`` (RoI max pooling) or ``"align"`` (RoI Align); see `POOLINGS`.
     """
 
     def __init__(
@@ -65,13 +75,15 @@ class FastRCNNHead(nn.Module):
         fc_dropout: float = 0.5,
         relu_dropout: float = 0.0,
         num_classes: int = 2,
+        pooling: str = "max",
     ) -> None:
         super().__init__()
-        if spatial_scale <= 0 or pool_size < 1 or num_classes < 2:
+        if spatial_scale <= 0 or pool_size < 1 or num_classes < 2 or pooling not in POOLINGS:
             raise ValueError(
                 f"bad head settings: spatial_scale={spatial_scale}, pool_size={pool_size}, "
-                f"num_classes={num_classes}"
+                f"num_classes={num_classes}, pooling={pooling!r} (one of {POOLINGS})"
             )
+        self.pooling = pooling
         self.in_channels = in_channels
         self.spatial_scale = float(spatial_scale)
         self._distinct_memo: tuple[list, tuple[Tensor, Tensor]] | None = None
@@ -119,12 +131,17 @@ class FastRCNNHead(nn.Module):
         return (self.feature_channels, self.pool_size, self.pool_size)
 
     def pool(self, feature_map: Tensor, boxes: Sequence[Tensor]) -> Tensor:
-        """RoI max pooling: (B, C, H', W') and B tensors (R_i, 4) -> (sum R_i, C, P, P)."""
+        """RoI pooling (``pooling``): (B, C, H', W') and B tensors (R_i, 4) -> (sum R_i, C, P,
+        P)."""
         # Pool in float32: half precision cannot represent every pixel coordinate of a 640 px
         # image (bfloat16 rounds 257..512 to even numbers), and the CPU kernel has no bfloat16.
         fmap = feature_map if feature_map.dtype == torch.float64 else feature_map.float()
         rois = [b.to(dtype=fmap.dtype, device=fmap.device) for b in boxes]
-        pooled = roi_pool(fmap, rois, self.pool_size, self.spatial_scale)
+        if self.pooling == "align":
+            pooled = roi_align(fmap, rois, self.pool_size, self.spatial_scale,
+                               sampling_ratio=ALIGN_SAMPLING_RATIO, aligned=True)
+        else:
+            pooled = roi_pool(fmap, rois, self.pool_size, self.spatial_scale)
         return pooled.to(feature_map.dtype)
 
     def forward(self, feature_map: Tensor, boxes: Sequence[Tensor]) -> HeadOutput:
@@ -133,7 +150,9 @@ class FastRCNNHead(nn.Module):
             raise ValueError(
                 f"got {len(boxes)} box tensors for a batch of {feature_map.shape[0]} images"
             )
-        if not self.training and sum(len(b) for b in boxes) > self.DEDUP_MIN_REGIONS:
+        # Only max pooling rounds boxes onto the grid, so only its windows coincide.
+        if (self.pooling == "max" and not self.training
+                and sum(len(b) for b in boxes) > self.DEDUP_MIN_REGIONS):
             return self._forward_distinct(feature_map, boxes)
         features = self.conv(self.pool(feature_map, boxes))
         hidden = self.fc(features)
