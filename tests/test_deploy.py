@@ -21,7 +21,7 @@ from adafuse.data.modalities import get_modality
 from adafuse.data.multimodal import MultiModalDataset
 from adafuse.deploy import Detector, MissingSensorError, ShippedModel, load_model, save_model
 from adafuse.deploy.inputs import FrameEncoder
-from adafuse.deploy.regions import LinearPrefilter, RoIPoolPlan
+from adafuse.deploy.regions import AlignPrefilter, LinearPrefilter, RoIPoolPlan
 from adafuse.deploy.zoo import ProposalSettings, zoo_dir, zoo_names
 from adafuse.detector import build_fusion_head
 from adafuse.engine.checkpoint import save_weights
@@ -243,17 +243,39 @@ def test_a_frame_context_gate_takes_the_fast_path_and_equals_the_evaluation(tiny
         flat.context_weight = kept
 
 
-def test_roi_align_models_run_the_evaluations_path(tiny_data):
-    model = random_model(method="mode", seed=1, arch="cifarnet-bn-align")
-    det = Detector(model=model, color_order="bgr")
-    assert not det.fast and det._pool is None
-    ds = MultiModalDataset(root=tiny_data, split="test", modalities=["rgb", "depth"])
-    res = detect_all(ds, model.proposals.build(ds[0].size[0]), fused={"f": det.fused},
-                     device=torch.device("cpu"))
-    for rec, frame in zip(ds.images, res["f"].frames, strict=True):
-        a = det(*read_frame(tiny_data, rec))
-        np.testing.assert_allclose(a.scores, frame.result.det_scores, atol=1e-5)
-        np.testing.assert_allclose(a.weights, frame.det_weights, atol=1e-5)
+@pytest.mark.parametrize("method", ["mode", "late", None])
+def test_the_fast_path_of_roi_align_experts_equals_the_evaluation(tiny_data, method):
+    mods = ("rgb", "depth") if method else ("rgb",)
+    model = random_model(mods, method=method, seed=1, arch="cifarnet-bn-align")
+    fast = Detector(model=model, color_order="bgr")
+    ref = Detector(model=model, color_order="bgr", fast=False)
+    assert fast._align and (fast._prefilters is None) == (method == "late")
+    # The channels-last backbones round differently, and these untrained experts give many
+    # equal scores, whose NMS order float rounding decides; with the model's own backbones
+    # the pre-filter path must give the evaluation's detections exactly.
+    fast._backbones = [e.backbone for e in fast.experts]
+    for rec in json.loads((tiny_data / "annotations.json").read_text())["images"][-3:]:
+        rgb, depth = read_frame(tiny_data, rec)
+        a = fast(rgb, depth)
+        assert len(a) > 0
+        _compare(a, ref(rgb, depth))
+        if method == "mode":
+            _compare(fast(None, depth), ref(None, depth))
+
+
+def test_the_roi_align_prefilter_gives_the_heads_logits():
+    torch.manual_seed(0)
+    expert = build_expert("cifarnet-bn-align").eval()
+    with torch.no_grad():
+        expert.head.cls_score.weight.normal_(0.0, 0.05)
+        fmap = torch.rand(1, 64, 30, 40)
+        xy = torch.rand(400, 2) * torch.tensor([300.0, 220.0])
+        boxes = torch.cat((xy, xy + torch.rand(400, 2) * 80 + 2), 1)
+        logits = expert.head(fmap, [boxes]).class_logits
+        got = AlignPrefilter.from_head(expert.head).logits(fmap, boxes)
+    torch.testing.assert_close(got, logits[:, 1] - logits[:, 0], rtol=0, atol=1e-4)
+    with pytest.raises(ValueError, match="RoI Align"):
+        AlignPrefilter.from_head(build_expert("cifarnet-bn").head)
 
 
 def test_fast_path_equals_the_evaluation_without_a_sensor(tiny_data):

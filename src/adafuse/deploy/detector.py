@@ -35,9 +35,11 @@ quantities, computed with less work and fewer synchronisation points:
   threshold, and the heads and the gate's first layer read the pooled maps in their
   gathered layout (`adafuse.deploy.regions`).
 
-The fast path covers RoI max pooling (every shipped model). Experts with RoI Align
-(``cifarnet-bn-align``) sample each window at its exact coordinates, so windows do not share
-pooled maps and there is no table to look up: they run the evaluation's path.
+RoI Align experts (``cifarnet-bn-align``) sample each window at its exact coordinates, so
+windows do not share pooled maps and there is no table to look up; their fast path runs the
+evaluation's heads, but only on the windows that an exact linear pre-filter
+(`adafuse.deploy.regions.AlignPrefilter`, position-sensitive RoI Align of per-bin score maps)
+cannot rule out.
 
 Pooling is exact; the sums are in another order, so scores agree with the evaluation's to
 float32 rounding (~1e-7). NMS then sometimes breaks a near-tie between two overlapping
@@ -63,7 +65,13 @@ from torch import Tensor, nn
 
 from adafuse.core.errors import AdafuseError
 from adafuse.deploy.inputs import EncodedFrame, FrameEncoder, sensors_for
-from adafuse.deploy.regions import FlatHeads, LinearPrefilter, RoIPoolPlan, head_is_linear
+from adafuse.deploy.regions import (
+    AlignPrefilter,
+    FlatHeads,
+    LinearPrefilter,
+    RoIPoolPlan,
+    head_is_linear,
+)
 from adafuse.deploy.zoo import ShippedModel, load_model
 from adafuse.detector import FusedOutput, MissingSensorError, detections_from_output
 from adafuse.fusion import average_probs, gate_weights, mixture_probs
@@ -198,8 +206,7 @@ class Detector:
         device: ``"cpu"``, ``"cuda"``, ``"cuda:N"`` or ``"auto"``.
         score_threshold: regions at or below this fused probability are dropped (0.05).
         nms_threshold: NMS IoU (0.3); max_detections: at most this many per frame (100).
-        fast: the fast region path (see the module docstring) or the evaluation's (always
-            the evaluation's for RoI Align experts).
+        fast: the fast region path (see the module docstring) or the evaluation's.
         color_order: ``"rgb"`` or ``"bgr"`` (OpenCV) for RGB frames.
         depth_unit: ``"mm"`` (the dataset's 16-bit PNGs) or ``"m"`` for depth frames.
         expert_threads: threads running the experts side by side in the fast path, each
@@ -226,31 +233,36 @@ class Detector:
         self.score_threshold = float(score_threshold)
         self.nms_threshold = float(nms_threshold)
         self.max_detections = int(max_detections)
+        self.fast = bool(fast)
         self.experts = [e.to(self.device).eval() for e in model.experts]
-        # The fast path's pooling tables are RoI max pooling's (see the module docstring).
-        self.fast = bool(fast) and all(e.head.pooling == "max" for e in self.experts)
+        # The pooling tables are RoI max pooling's; RoI Align experts have their own fast path.
+        self._align = any(e.head.pooling == "align" for e in self.experts)
         # The fast path's backbones: copies with channels-last weights. With them oneDNN
         # picks its channels-last kernels for any input layout (4x faster for CifarNet at
         # 640x480, same arithmetic up to float rounding); the model itself is untouched.
         self._backbones = [copy.deepcopy(e.backbone).to(memory_format=torch.channels_last)
-                           for e in self.experts] if self.fast else []
+                           for e in self.experts] if fast else []
         self.fused = model.fused_detector().to(self.device).eval() if model.is_fused else None
         self.encoder = FrameEncoder(modalities=model.modalities, scale=model.scale,
                                     flow=model.flow, color_order=color_order,
                                     depth_unit=depth_unit, on_bad_sensor=on_bad_sensor)
         # The pre-filter needs every expert's class layer to read the pooled maps linearly,
         # and a fusion whose score is bounded by the experts' (not late fusion).
-        self._prefilters = ([LinearPrefilter.from_head(e.head) for e in self.experts]
+        prefilter = AlignPrefilter if self._align else LinearPrefilter
+        self._prefilters = ([prefilter.from_head(e.head) for e in self.experts]
                             if all(head_is_linear(e.head) for e in self.experts)
                             and model.method != "late" else None)
+        if self._align and self._prefilters is not None:
+            self._prefilters = [f.to(self.device) for f in self._prefilters]
         head = model.fusion_head
         self._flat = (FlatHeads(experts=self.experts, fusion_head=head).to(self.device)
-                      if FlatHeads.applies(self.experts, head) else None)
+                      if not self._align and FlatHeads.applies(self.experts, head) else None)
         self._regions: dict[tuple[int, int], Tensor] = {}
         self._plans: dict[tuple[int, int, int, int], RoIPoolPlan] = {}
         self._lock = threading.Lock()  # expert threads may ask for the same plan
         self._expert_threads = expert_threads
-        self._pool = self._expert_pool(expert_threads) if self.fast else None
+        self._pool = (self._expert_pool(expert_threads) if self.fast and not self._align
+                      else None)
         self._pool_pid = os.getpid()
 
     @classmethod
@@ -619,10 +631,38 @@ class Detector:
         timings["nms"] = time.perf_counter() - t2
         return d.boxes, d.scores, d.weights, d.frame_weights
 
+    def _detect_align(self, frame: EncodedFrame, regions: Tensor, present: list[bool],
+                      timings: dict[str, float]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The fast path of RoI Align experts: the backbones (channels-last), the exact
+        pre-filter on every window, then `_detect_reference`'s heads and fusion on the windows
+        that can pass the threshold."""
+        fmaps = {}
+        for k, m in enumerate(self.modalities):
+            if m in frame.images:
+                t0 = time.perf_counter()
+                x = frame.images[m].to(self.device).contiguous(memory_format=torch.channels_last)
+                fmaps[k] = self._backbones[k](x)
+                timings["backbones"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        if self._prefilters is not None:
+            best = torch.stack([self._prefilters[k].logits(f, regions)
+                                for k, f in fmaps.items()]).amax(dim=0)
+            floor = LinearPrefilter.logit(max(self.score_threshold, 1e-6)) - PREFILTER_MARGIN
+            regions = regions[best > floor]
+        outs = {k: self.experts[k].score_feature_map(f, [regions]) for k, f in fmaps.items()}
+        timings["heads"] += time.perf_counter() - t0
+        return self._detections_reference(outs, frame, regions, present, timings)
+
     def _detect_reference(self, frame: EncodedFrame, regions: Tensor, present: list[bool],
                           timings: dict[str, float]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """`adafuse.engine.fused_eval.detect_all`'s computation for one frame."""
         outs = self._expert_outputs_reference(frame, regions, timings)
+        return self._detections_reference(outs, frame, regions, present, timings)
+
+    def _detections_reference(self, outs: dict[int, ExpertOutput], frame: EncodedFrame,
+                              regions: Tensor, present: list[bool], timings: dict[str, float]
+                              ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Threshold, fusion and NMS of the present experts' outputs on ``regions``."""
         size, m, thr = frame.size, len(self.modalities), self.score_threshold
         t0 = time.perf_counter()
         if self.fused is None:
@@ -669,7 +709,8 @@ class Detector:
             raise MissingSensorError(f"{exc}; dropped: " + "; ".join(
                 f"{k}: {v}" for k, v in frame.bad_sensors.items())) from None
         regions = self._regions_for(frame.size)
-        run = self._detect_fast if self.fast else self._detect_reference
+        run = (self._detect_reference if not self.fast
+               else self._detect_align if self._align else self._detect_fast)
         boxes, scores, weights, frame_weights = run(frame, regions, present, timings)
         # Back to the pixels of the frame as given (the model may resize it).
         sy = frame.input_size[0] / frame.size[0]

@@ -19,6 +19,8 @@ detector's time. Two facts make the same numbers much cheaper:
    (nor enter MoDE's gate, see `adafuse.engine.fused_eval`), so only the few others get the
    exact head; the filter keeps a margin far above float32 rounding, so it never drops a
    region the exact head would keep.
+3. The same holds for RoI Align experts (`AlignPrefilter`): RoI Align is linear in the map, so
+   the logit is position-sensitive RoI Align of 36 per-bin score maps, one channel per bin.
 
 Boxes are (R, 4) float32 ``(x1, y1, x2, y2)`` input pixels; feature maps (1, C, H', W').
 """
@@ -32,8 +34,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+from torchvision.ops import ps_roi_align
 
-from adafuse.models.fast_rcnn import FastRCNNHead
+from adafuse.models.fast_rcnn import ALIGN_SAMPLING_RATIO, FastRCNNHead
 
 __all__ = ["FlatHeads", "LinearPrefilter", "RoIPoolPlan", "bins_last_weight", "head_is_linear"]
 
@@ -233,6 +236,54 @@ class LinearPrefilter:
     def logit(probability: float) -> float:
         """The logit difference at which the person probability is ``probability``."""
         return math.log(probability / (1.0 - probability))
+
+
+@dataclass
+class AlignPrefilter:
+    """`LinearPrefilter` for a linear head on RoI Align maps: exact logits of every window at a
+    fraction of the pooling's cost.
+
+    RoI Align is linear in the feature map, so the person-minus-background logit of a window
+    is the sum over bins (i, j) of bin (i, j)'s RoI Align of one score map, the map seen
+    through that bin's weights (a 1x1 convolution with P*P outputs). That is
+    position-sensitive RoI Align (`torchvision.ops.ps_roi_align`, R-FCN's pooling) with one
+    channel per bin: P*P channels instead of C per window.
+
+    Args:
+        weight: (P*P, C, 1, 1) the class layer's person row minus its background row, one
+            1x1 filter per bin.
+        bias: the bias difference.
+        pool_size: P. spatial_scale: 1 / the backbone's stride.
+    """
+
+    weight: Tensor
+    bias: float
+    pool_size: int
+    spatial_scale: float
+
+    @classmethod
+    def from_head(cls, head: FastRCNNHead, person: int = 1) -> AlignPrefilter:
+        if not head_is_linear(head) or head.pooling != "align":
+            raise ValueError("the RoI Align pre-filter needs a linear head on RoI Align maps")
+        w = head.cls_score.weight.detach().float()
+        b = head.cls_score.bias.detach().float()
+        c, p, _ = head.feature_shape
+        diff = (w[person] - w[1 - person]).reshape(c, p * p).t()
+        return cls(weight=diff.reshape(p * p, c, 1, 1).contiguous(),
+                   bias=float(b[person] - b[1 - person]), pool_size=p,
+                   spatial_scale=head.spatial_scale)
+
+    def to(self, device: torch.device) -> AlignPrefilter:
+        self.weight = self.weight.to(device)
+        return self
+
+    def logits(self, feature_map: Tensor, boxes: Tensor) -> Tensor:
+        """(R,) float32 logit differences of ``boxes`` (R, 4) on a (1, C, H', W') map; the
+        head's logits up to float32 rounding (~1e-5: the sums are in another order)."""
+        scores = F.conv2d(feature_map.float(), self.weight)
+        pooled = ps_roi_align(scores, [boxes.float()], self.pool_size, self.spatial_scale,
+                              sampling_ratio=ALIGN_SAMPLING_RATIO)
+        return pooled.sum(dim=(1, 2, 3)) + self.bias
 
 
 def bins_last_weight(weight: Tensor, channels: int, pool: int) -> Tensor:
