@@ -164,15 +164,17 @@ def test_plan_with_given_experts_trains_only_the_rest(tmp_path):
     assert groups[0]["runs"][:3] == [rgb, "runs/seed0/cifarnet-bn/depth", channel]
 
 
-@pytest.mark.parametrize("problem", ["modality", "unfinished", "seeds"])
+@pytest.mark.parametrize("problem", ["modality", "unfinished", "seeds", "arch"])
 def test_plan_refuses_bad_given_experts(tmp_path, problem):
     run = _fake_expert_run(tmp_path / "run", "depth" if problem == "modality" else "rgb")
     if problem == "unfinished":
         (tmp_path / "run" / "model.safetensors").unlink()
     cfg = BenchmarkConfig(data=str(tmp_path), out=str(tmp_path / "b"),
-                          seeds=2 if problem == "seeds" else 1, given_experts=(("rgb", run),))
+                          seeds=2 if problem == "seeds" else 1, given_experts=(("rgb", run),),
+                          archs=("googlenet-xxs",) if problem == "arch" else ("cifarnet-bn",))
     match = {"modality": "an expert on 'depth', given as the rgb expert",
-             "unfinished": "not a finished train-expert run", "seeds": "--seeds 1"}[problem]
+             "unfinished": "not a finished train-expert run", "seeds": "--seeds 1",
+             "arch": "pass --archs cifarnet-bn"}[problem]
     with pytest.raises(AdafuseError, match=match):
         plan_jobs(cfg)
 

@@ -154,12 +154,18 @@ def plan_jobs(cfg: BenchmarkConfig) -> tuple[list[Job], list[dict[str, Any]]]:
             raise AdafuseError(f"{run}: not a finished train-expert run (no "
                                f"model.safetensors); given as the {m} expert")
         try:
-            trained_on = json.loads((Path(run) / "config.json").read_text()).get("modality")
+            run_cfg = json.loads((Path(run) / "config.json").read_text())
         except (OSError, ValueError) as exc:
             raise AdafuseError(f"{run}/config.json: cannot read the run config ({exc})"
                                ) from None
-        if trained_on != m:
-            raise AdafuseError(f"{run}: an expert on {trained_on!r}, given as the {m} expert")
+        if run_cfg.get("modality") != m:
+            raise AdafuseError(f"{run}: an expert on {run_cfg.get('modality')!r}, given as the "
+                               f"{m} expert")
+        # The benchmark's groups are named by architecture: a given expert must be of it.
+        if tuple(cfg.archs) != (run_cfg.get("arch"),):
+            raise AdafuseError(f"{run}: a {run_cfg.get('arch')} expert, but the benchmark's "
+                               f"architectures are {', '.join(cfg.archs)}; pass --archs "
+                               f"{run_cfg.get('arch')}")
     common = {"data": data, "device": cfg.device, "progress": False, "test_eval": False,
               "val_every": 0, "max_eval_images": cfg.val_images}
     no_augment = {} if cfg.augment else AUGMENTATION_OFF
