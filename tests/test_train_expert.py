@@ -192,8 +192,8 @@ def test_ddp_two_cpu_processes_end_with_identical_weights(tiny_data, tmp_path):
 
 
 def test_clear_errors(tiny_data, tmp_path):
-    with pytest.raises(AdafuseError,
-                       match="unknown --arch 'vgg16'.*cifarnet, cifarnet-bn, googlenet"):
+    with pytest.raises(AdafuseError, match="unknown --arch 'vgg16'.*cifarnet, cifarnet-bn, "
+                       "cifarnet-bn-align, googlenet"):
         _cfg(tiny_data, tmp_path / "r", arch="vgg16")
     with pytest.raises(AdafuseError, match="unknown --recipe 'fast'.*paper, default"):
         _cfg(tiny_data, tmp_path / "r", recipe="fast")
