@@ -110,12 +110,12 @@ ARCH_SOLVER_DEFAULTS: dict[str, dict[str, float]] = {
 # - paper: the release's solver and network exactly (SGD, step schedule, CifarNet), so that
 #   the paper's setting stays reproducible.
 # - default: chosen by measurement for accuracy per CPU-minute (docs/results.md, "Expert
-#   recipes"): a normalised CifarNet at stride 8, AdamW with a linear warm-up and cosine decay,
-#   128 regions per image.
+#   recipes"): a normalised CifarNet at stride 8 with RoI Align, AdamW with a linear warm-up
+#   and cosine decay, 128 regions per image.
 RECIPES: dict[str, dict[str, Any]] = {
     "paper": {"arch": "cifarnet", "optimizer": "sgd", "lr": 0.001, "momentum": 0.9,
               "lr_schedule": "step", "warmup_iters": 0, "regions_per_image": 64},
-    "default": {"arch": "cifarnet-bn", "optimizer": "adamw", "lr": 0.002, "momentum": 0.9,
+    "default": {"arch": "cifarnet-bn-align", "optimizer": "adamw", "lr": 0.002, "momentum": 0.9,
                 "weight_decay": 0.05, "lr_schedule": "cosine", "warmup_iters": 100,
                 "regions_per_image": 128, "first_conv_lr_mult": 1.0},
 }
