@@ -40,8 +40,9 @@ def test_plan_of_one_seed_and_arch(tmp_path):
     by_name = {j.name.split("/")[-1]: j for j in jobs}
     assert by_name["channel-rgbdof"].settings["modality"] == "rgb+depth+flow"
     # The default recipe's architecture; every expert job names its recipe.
-    assert by_name["mode-rgbdof"].needs == ("seed0/cifarnet-bn/rgb", "seed0/cifarnet-bn/depth",
-                                            "seed0/cifarnet-bn/flow")
+    assert by_name["mode-rgbdof"].needs == ("seed0/cifarnet-bn-align/rgb",
+                                            "seed0/cifarnet-bn-align/depth",
+                                            "seed0/cifarnet-bn-align/flow")
     assert {j.settings["recipe"] for j in jobs if j.kind == "expert"} == {"default"}
     assert by_name["average-rgbd"].iters == 0 and by_name["late-rgbd"].iters == 3
     assert by_name["rgb"].iters == 7
@@ -126,25 +127,24 @@ def test_tiny_benchmark_end_to_end_and_reuse(tiny_data, tmp_path):
     logs: list[str] = []
     first = run_benchmark(cfg, log=logs.append)
     assert len(first.trained) == 5 and not first.reused
-    report = first.reports["seed0/cifarnet-bn"]
+    report = first.reports["seed0/cifarnet-bn-align"]
     assert {"expert:rgb", "expert:depth", "mode-rgbd", "mode-rgbd/switching", "late-rgbd",
             "average-rgbd"} <= set(report["methods"])
     bench = json.loads((tmp_path / "bench" / "benchmark.json").read_text())
-    assert bench["groups"][0]["runs"][0] == "runs/seed0/cifarnet-bn/rgb"
-    assert (tmp_path / "bench" / "runs/seed0/cifarnet-bn/rgb/train.log").is_file()
+    assert bench["groups"][0]["runs"][0] == "runs/seed0/cifarnet-bn-align/rgb"
+    assert (tmp_path / "bench" / "runs/seed0/cifarnet-bn-align/rgb/train.log").is_file()
     logs.clear()
     again = run_benchmark(cfg, log=logs.append)
     assert again.trained == [] and len(again.reused) == 5
     assert any("reusing the evaluation" in line for line in logs)
     # The same numbers, read back from the saved evaluation (NaN != NaN, so compare text).
-    assert json.dumps(again.reports["seed0/cifarnet-bn"]["methods"], sort_keys=True) == \
+    assert json.dumps(again.reports["seed0/cifarnet-bn-align"]["methods"], sort_keys=True) == \
         json.dumps(report["methods"], sort_keys=True)
 
 
-def _fake_expert_run(folder, modality: str) -> str:
+def _fake_expert_run(folder, modality: str, arch: str = "cifarnet-bn-align") -> str:
     folder.mkdir(parents=True)
-    (folder / "config.json").write_text(json.dumps({"modality": modality,
-                                                    "arch": "cifarnet-bn"}))
+    (folder / "config.json").write_text(json.dumps({"modality": modality, "arch": arch}))
     (folder / "model.safetensors").write_bytes(b"x")
     return str(folder)
 
@@ -160,8 +160,8 @@ def test_plan_with_given_experts_trains_only_the_rest(tmp_path):
     assert list(by_name) == ["depth", "mode-rgbd", "late-rgbd", "average-rgbd"]
     # The given run is used by path and is nothing to wait for; the depth expert is.
     assert by_name["mode-rgbd"].settings["experts"][0] == rgb
-    assert by_name["mode-rgbd"].needs == ("seed0/cifarnet-bn/depth",)
-    assert groups[0]["runs"][:3] == [rgb, "runs/seed0/cifarnet-bn/depth", channel]
+    assert by_name["mode-rgbd"].needs == ("seed0/cifarnet-bn-align/depth",)
+    assert groups[0]["runs"][:3] == [rgb, "runs/seed0/cifarnet-bn-align/depth", channel]
 
 
 @pytest.mark.parametrize("problem", ["modality", "unfinished", "seeds", "arch"])
@@ -171,10 +171,10 @@ def test_plan_refuses_bad_given_experts(tmp_path, problem):
         (tmp_path / "run" / "model.safetensors").unlink()
     cfg = BenchmarkConfig(data=str(tmp_path), out=str(tmp_path / "b"),
                           seeds=2 if problem == "seeds" else 1, given_experts=(("rgb", run),),
-                          archs=("googlenet-xxs",) if problem == "arch" else ("cifarnet-bn",))
+                          archs=("googlenet-xxs",) if problem == "arch" else ("cifarnet-bn-align",))
     match = {"modality": "an expert on 'depth', given as the rgb expert",
              "unfinished": "not a finished train-expert run", "seeds": "--seeds 1",
-             "arch": "pass --archs cifarnet-bn"}[problem]
+             "arch": "pass --archs cifarnet-bn-align"}[problem]
     with pytest.raises(AdafuseError, match=match):
         plan_jobs(cfg)
 
@@ -183,7 +183,9 @@ def test_demo_plans_at_quick_size(tmp_path):
     from adafuse.engine.demo import demo_benchmark_config, demo_size
 
     shipped = demo_size(quick=True, from_scratch=False)
-    given = [(m, _fake_expert_run(tmp_path / name, m)) for m, name in shipped.shipped]
+    # The shipped experts use RoI max pooling (cifarnet-bn).
+    given = [(m, _fake_expert_run(tmp_path / name, m, "cifarnet-bn"))
+             for m, name in shipped.shipped]
     cfg = demo_benchmark_config(tmp_path / "demo", tmp_path, shipped, given_experts=given)
     jobs, groups = plan_jobs(cfg)
     # Stage 2 only, on the shipped experts: MoDE, late fusion and average (switching is the

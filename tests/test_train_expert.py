@@ -144,7 +144,7 @@ def test_recipe_paper_is_the_release_configuration(tiny_data):
 def test_default_recipe_settings_and_schedule_by_hand(tiny_data):
     cfg = build_train_config(data=str(tiny_data), modality="depth", out="x", iters=1100)
     assert (cfg.recipe, cfg.arch, cfg.optimizer, cfg.lr_schedule) == (
-        "default", "cifarnet-bn", "adamw", "cosine")
+        "default", "cifarnet-bn-align", "adamw", "cosine")
     assert (cfg.warmup_iters, cfg.regions_per_image, cfg.weight_decay) == (100, 128, 0.05)
     # A short run warms up over a tenth of it; a given value is kept.
     assert build_train_config(data=".", modality="rgb", out="x", iters=300).warmup_iters == 30

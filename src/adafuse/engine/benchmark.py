@@ -58,7 +58,7 @@ class BenchmarkConfig:
     out: str
     seeds: int = 1
     recipe: str = "default"  # the experts' (train-expert --recipe)
-    archs: tuple[str, ...] = ("cifarnet-bn",)  # the default recipe's
+    archs: tuple[str, ...] = ("cifarnet-bn-align",)  # the default recipe's
     modalities: tuple[str, ...] = ("rgb", "depth", "flow")
     expert_iters: int = 2000
     fusion_iters: int = 1500
