@@ -24,17 +24,20 @@ from expert_runs import add_run_options, threads_per_run, train_expert_run
 VARIANTS: dict[str, list[str]] = {
     "default": ["--recipe", "default"],
     "paper": ["--recipe", "paper"],
-    # The default with one part of it replaced by the paper's:
+    # The default with RoI max pooling (the paper's pooling; the default recipe until RoI Align
+    # measured better). The rows after it undo one more part of that max-pooling default,
+    # as docs/results.md measured them.
+    "max-pooling": ["--recipe", "default", "--arch", "cifarnet-bn"],
     "no-normalisation": ["--recipe", "default", "--arch", "cifarnet",
                          "--first-conv-lr-mult", str(1 / 64)],  # Adam: undo conv1's 1/64 init
-    "sgd": ["--recipe", "default", "--optimizer", "sgd", "--lr", "0.01",
+    "sgd": ["--recipe", "default", "--arch", "cifarnet-bn", "--optimizer", "sgd", "--lr", "0.01",
             "--weight-decay", "0.0001"],
-    "constant-lr": ["--recipe", "default", "--lr-schedule", "step", "--warmup-iters", "0"],
-    "64-regions": ["--recipe", "default", "--regions-per-image", "64"],
-    "no-hard-negatives": ["--recipe", "default", "--hard-negative-fraction", "0"],
-    "no-augmentation": ["--recipe", "default", "--no-augment"],
-    # The default with one part added: RoI Align instead of RoI max pooling.
-    "roi-align": ["--recipe", "default", "--arch", "cifarnet-bn-align"],
+    "constant-lr": ["--recipe", "default", "--arch", "cifarnet-bn", "--lr-schedule", "step",
+                    "--warmup-iters", "0"],
+    "64-regions": ["--recipe", "default", "--arch", "cifarnet-bn", "--regions-per-image", "64"],
+    "no-hard-negatives": ["--recipe", "default", "--arch", "cifarnet-bn",
+                          "--hard-negative-fraction", "0"],
+    "no-augmentation": ["--recipe", "default", "--arch", "cifarnet-bn", "--no-augment"],
 }
 
 

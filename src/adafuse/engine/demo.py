@@ -112,11 +112,10 @@ def demo_benchmark_config(out: Path, data: Path, size: DemoSize, *,
     if {m for m, _ in given_experts} != {m for m, _ in size.shipped}:
         raise AdafuseError("the demo needs exactly the experts of its variant: "
                            + (", ".join(m for m, _ in size.shipped) or "none"))
-    # The shipped experts are CifarNet-BN with RoI max pooling (trained before RoI Align was
-    # the default recipe's); from scratch the demo trains the default recipe's experts.
-    arch = "cifarnet-bn" if size.shipped else "cifarnet-bn-align"
+    # CifarNet-BN with RoI max pooling: the shipped experts' architecture, and the one the
+    # from-scratch demo's timing was measured with (RoI Align experts evaluate slower).
     return BenchmarkConfig(data=str(data), out=str(out / "benchmark"), seeds=1,
-                           archs=(arch,), modalities=size.modalities,
+                           archs=("cifarnet-bn",), modalities=size.modalities,
                            expert_iters=size.expert_iters, fusion_iters=size.fusion_iters,
                            fusion_lr=size.fusion_lr, scale=size.scale,
                            val_images=size.val_images, max_test_images=size.test_images,
