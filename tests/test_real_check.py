@@ -165,7 +165,7 @@ def test_converted_fixtures_train_an_expert(sources, tmp_path, capsys):
                      "--out", str(tmp_path / "run"), "--iters", "3", "--workers",
                      "0", "--quiet"]) == 0
     out = capsys.readouterr().out
-    assert "test AP at IoU 0.6 after 3 steps (default recipe, cifarnet-bn, depth)" in out
+    assert "test AP at IoU 0.6 after 3 steps (default recipe, cifarnet-bn-align, depth)" in out
     assert (tmp_path / "run" / "model.safetensors").is_file()
     rp = tmp_path / "rp"
     assert cli_main(["convert", "rgbd-people", str(sources["rgbd-people"]), str(rp),
