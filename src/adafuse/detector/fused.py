@@ -226,9 +226,7 @@ class FusedDetector(nn.Module):
         A missing sensor's maps are zeros, as in stage-2 sensor dropout.
         """
         rows = outputs[0].feature_rows
-        counts = torch.tensor(outputs[0].regions_per_image, device=mask.device)
-        region_image = torch.repeat_interleave(torch.arange(len(counts), device=mask.device),
-                                               counts)
+        region_image = outputs[0].region_image()
         shared = (rows is not None and (present is None or present.dim() == 1)
                   and all(o.feature_rows is not None and torch.equal(o.feature_rows, rows)
                           for o in outputs[1:]))
@@ -239,7 +237,8 @@ class FusedDetector(nn.Module):
                 # present is per frame here, so the mask is the same on every row.
                 features = [f * mask[0, k].to(f.dtype) for k, f in enumerate(features)]
             # A distinct RoI belongs to one image (the RoIs carry their batch index).
-            distinct_image = torch.zeros(len(distinct), dtype=torch.int64, device=mask.device)
+            distinct_image = torch.zeros(len(distinct), dtype=torch.int64,
+                                         device=region_image.device)
             distinct_image[rows] = region_image
             return features, rows, distinct_image
         features = [o.features * mask[:, k].to(o.features.dtype).view(-1, 1, 1, 1)

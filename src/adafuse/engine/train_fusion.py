@@ -260,9 +260,7 @@ def fusion_training_step(
         mean_w = None
     else:
         if detector.fusion_head.frame_context:
-            counts = torch.tensor(outs[0].regions_per_image, device=device)
-            image = torch.repeat_interleave(torch.arange(len(counts), device=device), counts)
-            logits = head(features, context=frame_context(outs, image, mask))
+            logits = head(features, context=frame_context(outs, outs[0].region_image(), mask))
         else:
             logits = head(features)
         w = gate_weights(logits, mask)

@@ -68,6 +68,11 @@ class ExpertOutput:
             return self.distinct_features
         return self.distinct_features[self.feature_rows]
 
+    def region_image(self) -> Tensor:
+        """(R,) int64: the image (batch index) of each region."""
+        counts = torch.tensor(self.regions_per_image, device=self.class_logits.device)
+        return torch.repeat_interleave(torch.arange(len(counts), device=counts.device), counts)
+
     def split(self, tensor: Tensor) -> tuple[Tensor, ...]:
         """Split a per-region tensor (R, ...) into one tensor per image."""
         return torch.split(tensor, list(self.regions_per_image))
