@@ -100,6 +100,30 @@ def test_run_state_reuses_same_settings_and_refuses_others(tiny_data, tmp_path):
         _run_state(job, planned)
 
 
+def test_run_state_keeps_a_finished_average_when_the_solver_changes(tiny_data, tmp_path):
+    # average trains nothing: its optimizer and lr say nothing about the finished run, but
+    # which experts it averages and its box rule do.
+    cfg = BenchmarkConfig(data=str(tiny_data), out=str(tmp_path / "b"), expert_iters=5)
+    jobs = plan_jobs(cfg)[0]
+    average = next(j for j in jobs if j.name.endswith("/average-rgbd"))
+    planned = _planned_config(average)
+    average.run_dir.mkdir(parents=True)
+    (average.run_dir / "model.safetensors").write_bytes(b"x")
+    (average.run_dir / "summary.json").write_text(json.dumps({"step": 0}))
+    (average.run_dir / "config.json").write_text(json.dumps({**planned, "optimizer": "adamw",
+                                                             "lr": 0.123}))
+    assert _run_state(average, planned) == "done"
+    (average.run_dir / "config.json").write_text(json.dumps({**planned, "box_source": "rgb"}))
+    with pytest.raises(AdafuseError, match="other settings.*box_source"):
+        _run_state(average, planned)
+    mode = next(j for j in jobs if j.name.endswith("/mode-rgbd"))
+    planned = _planned_config(mode)
+    mode.run_dir.mkdir(parents=True)
+    (mode.run_dir / "config.json").write_text(json.dumps({**planned, "lr": 0.123}))
+    with pytest.raises(AdafuseError, match="other settings.*lr"):
+        _run_state(mode, planned)
+
+
 def _report(ap: float, recall: float, dark: float) -> dict:
     def res(a, r):
         return {"ap": a, "recall": r, "eer": None}

@@ -48,6 +48,11 @@ FUSION_TRAINED = ("mode", "late")
 _NOT_LEARNED = {"out", "progress", "device", "workers", "checkpoint_every", "log_every",
                 "val_every", "max_eval_images", "test_eval"}
 _PATH_KEYS = {"data", "experts"}
+# How a run is trained, not what it is: a run of 0 steps (average) learns nothing, so a finished
+# one stays valid when the planned solver changes.
+_SOLVER_KEYS = {"optimizer", "lr", "momentum", "weight_decay", "lr_step", "lr_gamma",
+                "relu_dropout", "fc_dropout", "sensor_dropout", "hard_negative_fraction",
+                "train_split"}
 
 
 # Stage 2's learning rate per optimizer when none is given: 0.005 for SGD (at the paper's
@@ -243,7 +248,8 @@ def _run_state(job: Job, planned: dict[str, Any]) -> str:
         saved = json.loads(cfg_path.read_text())
     except ValueError as exc:
         raise AdafuseError(f"{cfg_path}: unreadable run config ({exc})") from None
-    diff = settings_diff(saved, planned, ignore=_NOT_LEARNED, path_keys=_PATH_KEYS)
+    ignore = _NOT_LEARNED | _SOLVER_KEYS if job.iters == 0 else _NOT_LEARNED
+    diff = settings_diff(saved, planned, ignore=ignore, path_keys=_PATH_KEYS)
     if diff:
         details = ", ".join(f"{k}: {saved.get(k)!r} here, {planned[k]!r} planned" for k in diff)
         raise AdafuseError(f"{run_dir}: holds a run with other settings ({details}); choose "
