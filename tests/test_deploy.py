@@ -244,6 +244,25 @@ def test_a_frame_context_gate_takes_the_fast_path_and_equals_the_evaluation(tiny
         flat.context_weight = kept
 
 
+def test_a_scores_gate_runs_the_structured_fast_path_and_equals_the_evaluation(tiny_data):
+    model = random_model(method="mode", seed=3, gate_input="regions+scores")
+    fast = Detector(model=model, color_order="bgr")
+    # The flat heads fold the gate's first layer into the experts' maps; this gate also reads
+    # their scores, so the fast path keeps the heads as they are.
+    assert fast._flat is None
+    ds = MultiModalDataset(root=tiny_data, split="test", modalities=["rgb", "depth"])
+    res = detect_all(ds, model.proposals.build(ds[0].size[0]), fused={"f": fast.fused},
+                     device=torch.device("cpu"))
+    ref = Detector(model=model, color_order="bgr", fast=False)
+    for rec, frame in zip(ds.images, res["f"].frames, strict=True):
+        rgb, depth = read_frame(tiny_data, rec)
+        a = fast(rgb, depth)
+        _compare(a, ref(rgb, depth))
+        np.testing.assert_allclose(a.scores, frame.result.det_scores, atol=1e-5)
+        np.testing.assert_allclose(a.weights, frame.det_weights, atol=1e-5)
+        _compare(fast(None, depth), ref(None, depth))
+
+
 @pytest.mark.parametrize("method", ["mode", "late", None])
 def test_the_fast_path_of_roi_align_experts_equals_the_evaluation(tiny_data, method):
     mods = ("rgb", "depth") if method else ("rgb",)

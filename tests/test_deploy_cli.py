@@ -132,6 +132,7 @@ def test_video_falls_back_to_gif_where_mp4_cannot_be_opened(tmp_path, monkeypatc
 
 @pytest.mark.parametrize("method,gate_input,box_source", [
     ("mode", "regions", "gated"), ("mode", "regions+frame", "gated"),
+    ("mode", "regions+scores", "gated"),
     ("mode", "regions", "posterior"), ("switching", "regions", "gated"),
     ("average", "regions", "gated"), ("late", "regions", "gated"), (None, "regions", "gated")])
 def test_the_export_graph_computes_what_the_detector_does(method, gate_input, box_source):
@@ -159,6 +160,7 @@ def test_the_export_graph_computes_what_the_detector_does(method, gate_input, bo
 @pytest.mark.parametrize("arch,gate_input", [("cifarnet", "regions"),
                                              ("cifarnet-bn", "regions"),
                                              ("cifarnet-bn", "regions+frame"),
+                                             ("cifarnet-bn", "regions+scores"),
                                              ("cifarnet-bn-align", "regions")])
 def test_onnx_export_matches_pytorch_in_onnxruntime(tmp_path, capsys, arch, gate_input):
     pytest.importorskip("onnx")

@@ -150,13 +150,13 @@ def test_bad_configurations_are_refused():
                       method="average", fusion_head=None)
 
 
-@pytest.mark.parametrize("method", ["mode", "late", "mode+frame"])
+@pytest.mark.parametrize("method", ["mode", "late", "mode+frame", "mode+scores"])
 @pytest.mark.parametrize("present", [None, [True, False]])
 def test_head_on_distinct_rois_matches_the_head_on_every_region(method, present):
     if method == "late" and present is not None:
         pytest.skip("late fusion refuses a missing sensor")
-    method, _, context = method.partition("+")
-    det = _detector(method, gate_input="regions+frame" if context else "regions").eval()
+    method, _, extra = method.partition("+")
+    det = _detector(method, gate_input=f"regions+{extra}" if extra else "regions").eval()
     g = torch.Generator().manual_seed(3)
     # Two frames: with frame context each distinct RoI must read its own frame's context.
     images = [torch.randn(2, 3, 96, 128, generator=g) * 50 for _ in range(2)]

@@ -17,6 +17,7 @@ from adafuse.fusion import (
     gate_weights,
     mixture_nll,
     mixture_probs,
+    person_log_odds,
     switching_probs,
 )
 
@@ -159,6 +160,38 @@ def test_build_gate_choices():
         CifarNetGate(num_experts=1)
 
 
+def test_a_scores_gate_reads_each_experts_person_log_odds_after_the_regions():
+    gate = build_gate("cifarnet-bn", 2, 4, pool_size=2, gate_input="regions+scores")
+    assert gate.expert_scores and not gate.frame_context
+    assert gate.layers[1].in_features == 2 * 4 * 4 + 2
+    regions = [torch.zeros(3, 4, 2, 2), torch.zeros(3, 4, 2, 2)]
+    # p_person 0.5, 0.8, 0.2 for expert 0: log-odds 0, log 4, -log 4; expert 1 saturated.
+    probs = torch.tensor([[[0.5, 0.5], [0.0, 1.0]], [[0.2, 0.8], [1.0, 0.0]],
+                          [[0.8, 0.2], [0.5, 0.5]]])
+    scores = person_log_odds(probs)
+    log4 = float(torch.log(torch.tensor(4.0)))
+    torch.testing.assert_close(scores, torch.tensor([[0.0, 10.0], [log4, -10.0],
+                                                     [-log4, 0.0]]))
+    with torch.no_grad():
+        for param in gate.parameters():
+            param.zero_()
+        gate.layers[1].weight[0, 32] = 1.0   # hidden 0 = relu(score of expert 0)
+        gate.layers[1].weight[1, 33] = -1.0  # hidden 1 = relu(-score of expert 1)
+        gate.layers[3].weight[0, 0] = 1.0
+        gate.layers[3].weight[1, 1] = 1.0
+        torch.testing.assert_close(gate(regions, scores=scores),
+                                   torch.tensor([[0.0, 0.0], [log4, 10.0], [0.0, 0.0]]))
+        # A missing expert's score is zero, as its maps are.
+        logits = gate(regions, torch.tensor([True, False]), scores=scores)
+        torch.testing.assert_close(logits[:, 1], torch.zeros(3))
+    with pytest.raises(ValueError, match="log-odds"):
+        gate(regions)
+    with pytest.raises(ValueError, match="no expert scores"):
+        build_gate("cifarnet", 2, 4, pool_size=2)(regions, scores=scores)
+    with pytest.raises(ValueError, match="CifarNet experts only"):
+        build_gate("googlenet-xxs", 2, 128, gate_input="regions+scores")
+
+
 def test_a_frame_context_gate_reads_each_experts_context_after_the_regions():
     gate = build_gate("cifarnet-bn", 2, 4, pool_size=2, gate_input="regions+frame")
     assert gate.frame_context and gate.layers[1].in_features == 2 * 4 * 4 + 2 * 4
@@ -181,7 +214,7 @@ def test_a_frame_context_gate_reads_each_experts_context_after_the_regions():
         torch.testing.assert_close(logits[:, 1], torch.zeros(3))
     with pytest.raises(ValueError, match="frame context"):
         gate(regions)
-    with pytest.raises(ValueError, match="regions only"):
+    with pytest.raises(ValueError, match="no frame context"):
         build_gate("cifarnet", 2, 4, pool_size=2)(regions, context=context)
     with pytest.raises(ValueError, match="CifarNet experts only"):
         build_gate("googlenet-xxs", 2, 128, gate_input="regions+frame")

@@ -61,12 +61,14 @@ def test_experts_stay_bit_identical_and_the_gate_learns(experts, tmp_path):
     assert [r.split(",")[0] for r in rows] == ["2", "4", "6", "6"]  # 3 loss rows, 1 val AP
 
 
-def test_a_frame_context_gate_trains_and_evaluates_from_its_config(experts, tmp_path):
+@pytest.mark.parametrize("gate_input", ["regions+frame", "regions+scores"])
+def test_a_gate_with_more_inputs_trains_and_evaluates_from_its_config(experts, tmp_path,
+                                                                      gate_input):
     data, runs = experts
-    res = train_fusion(_cfg(data, runs, tmp_path / "ctx", gate_input="regions+frame"))
+    res = train_fusion(_cfg(data, runs, tmp_path / "ctx", gate_input=gate_input))
     assert res.step == 4
     cfg = json.loads((tmp_path / "ctx" / "config.json").read_text())
-    assert cfg["gate_input"] == "regions+frame"
+    assert cfg["gate_input"] == gate_input
     report, _ = evaluate_runs([tmp_path / "ctx"], data=data, split="test", device="cpu",
                               progress=False)
     assert report["methods"]["ctx"]["frames_without_input"] == 0

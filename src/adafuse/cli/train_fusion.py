@@ -58,7 +58,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="what the gate (mode, switching) reads: regions (the paper's gate: "
                    "each expert's pooled region maps) or regions+frame (also each expert's "
                    "frame context, the mean of its whole feature map: how dark or blurred the "
-                   "frame looks to it; CifarNet experts)")
+                   "frame looks to it; CifarNet experts) or regions+scores (also each "
+                   "expert's person log-odds of the region; CifarNet experts)")
     p.add_argument("--box-source", default="gated",
                    help="boxes of the fused detector: 'gated' (the mean of the experts' "
                    "regressed boxes weighted by the fusion's weights), 'posterior' (weighted by "

@@ -37,7 +37,7 @@ from torchvision.ops import roi_align, roi_pool
 from adafuse.core.errors import AdafuseError
 from adafuse.data.modalities import PIXEL_MEANS_BGR, get_modality
 from adafuse.deploy.zoo import ShippedModel
-from adafuse.fusion import BOX_RULES, fused_boxes
+from adafuse.fusion import BOX_RULES, fused_boxes, person_log_odds
 from adafuse.models.fast_rcnn import ALIGN_SAMPLING_RATIO
 from adafuse.ops.sampling import PERSON
 
@@ -108,12 +108,13 @@ class ExportableDetector(nn.Module):
         mask = present.view(1, m).expand(probs.shape[0], m)
         features = [o[0] * present[k].to(o[0].dtype) for k, o in enumerate(outs)]
         if self.method in ("mode", "switching"):
+            extra = {}
             if self.fusion_head.frame_context:
-                context = [o[3].expand(probs.shape[0], -1) * present[k].to(o[3].dtype)
-                           for k, o in enumerate(outs)]
-                logits = self.fusion_head(features, context=context)
-            else:
-                logits = self.fusion_head(features)
+                extra["context"] = [o[3].expand(probs.shape[0], -1) * present[k].to(o[3].dtype)
+                                    for k, o in enumerate(outs)]
+            if getattr(self.fusion_head, "expert_scores", False):
+                extra["scores"] = person_log_odds(probs) * mask.to(probs.dtype)
+            logits = self.fusion_head(features, **extra)
             weights = torch.softmax(logits.masked_fill(~mask, float("-inf")), dim=1)
             if self.method == "switching":
                 choice = weights.argmax(dim=1, keepdim=True)

@@ -360,6 +360,8 @@ class FlatHeads:
             return False
         if fusion_head is None:
             return True
+        if getattr(fusion_head, "expert_scores", False):
+            return False  # its first layer also reads the experts' outputs, not maps alone
         layers = getattr(fusion_head, "layers", None)
         return (isinstance(layers, nn.Sequential) and len(layers) >= 2
                 and isinstance(layers[0], nn.Flatten) and isinstance(layers[1], nn.Linear))

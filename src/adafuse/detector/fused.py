@@ -38,6 +38,7 @@ from adafuse.fusion import (
     fused_boxes,
     gate_weights,
     mixture_probs,
+    person_log_odds,
 )
 from adafuse.models.expert import ExpertOutput, FastRCNNExpert
 from adafuse.ops.boxes import postprocess_detections
@@ -123,9 +124,11 @@ def build_fusion_head(method: str, arch: str, num_experts: int, feature_channels
 
 
 def gate_input_of(head: nn.Module | None) -> str:
-    """What a fusion head reads: ``"regions+frame"`` for a gate with frame context, else
-    ``"regions"``."""
-    return "regions+frame" if getattr(head, "frame_context", False) else "regions"
+    """What a fusion head reads (one of `GATE_INPUTS`): ``"regions+frame"`` for a gate with
+    frame context, ``"regions+scores"`` for one with the experts' scores, else ``"regions"``."""
+    if getattr(head, "frame_context", False):
+        return "regions+frame"
+    return "regions+scores" if getattr(head, "expert_scores", False) else "regions"
 
 
 def frame_context(outputs: Sequence[ExpertOutput], image_index: Tensor, mask: Tensor
@@ -265,12 +268,17 @@ class FusedDetector(nn.Module):
         features, rows, row_image = self._head_inputs(outputs, mask, present)
         gate_logits = late_logits = None
         if self.method in ("mode", "switching"):
+            row_mask = mask[0].expand(len(row_image), m) if rows is not None else mask
+            extra = {}
             if self.fusion_head.frame_context:
-                row_mask = mask[0].expand(len(row_image), m) if rows is not None else mask
-                gate_logits = self.fusion_head(
-                    features, context=frame_context(outputs, row_image, row_mask))
-            else:
-                gate_logits = self.fusion_head(features)
+                extra["context"] = frame_context(outputs, row_image, row_mask)
+            if getattr(self.fusion_head, "expert_scores", False):
+                scores = person_log_odds(probs)
+                if rows is not None:
+                    # Regions that share a distinct RoI share its maps, hence its scores.
+                    scores = scores.new_zeros((len(row_image), m)).index_copy_(0, rows, scores)
+                extra["scores"] = scores * row_mask.to(scores.dtype)
+            gate_logits = self.fusion_head(features, **extra)
             gate_logits = gate_logits if rows is None else gate_logits[rows]
             weights = gate_weights(gate_logits, mask)
             if self.method == "switching":

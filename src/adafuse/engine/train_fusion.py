@@ -63,7 +63,7 @@ from adafuse.engine.trainer import (
     check_ranks_agree,
     restore_checkpoint,
 )
-from adafuse.fusion import GATE_INPUTS, gate_weights, mixture_nll
+from adafuse.fusion import GATE_INPUTS, gate_weights, mixture_nll, person_log_odds
 from adafuse.ops import RegionSampler, SlidingWindowProposals
 
 __all__ = ["LOG_FIELDS", "OPTIMIZERS", "TRAIN_SPLITS", "TrainFusionConfig", "TrainFusionResult",
@@ -259,12 +259,14 @@ def fusion_training_step(
         loss = nn.functional.cross_entropy(head(features), y)
         mean_w = None
     else:
-        if detector.fusion_head.frame_context:
-            logits = head(features, context=frame_context(outs, outs[0].region_image(), mask))
-        else:
-            logits = head(features)
-        w = gate_weights(logits, mask)
         probs = torch.stack([o.class_probs for o in outs], dim=1)
+        extra = {}
+        if detector.fusion_head.frame_context:
+            extra["context"] = frame_context(outs, outs[0].region_image(), mask)
+        if getattr(detector.fusion_head, "expert_scores", False):
+            extra["scores"] = person_log_odds(probs) * mask.to(probs.dtype)
+        logits = head(features, **extra)
+        w = gate_weights(logits, mask)
         loss = mixture_nll(w, probs, y)
         mean_w = w.detach().mean(dim=0)
     return _Step(loss=loss, num_foreground=int((y > 0).sum()), num_regions=int(y.numel()),

@@ -3,7 +3,14 @@
 Imports models' outputs (tensors) only; never data code.
 """
 
-from .gating import GATE_INPUTS, GATES, CifarNetGate, GoogLeNetGate, build_gate
+from .gating import (
+    GATE_INPUTS,
+    GATES,
+    CifarNetGate,
+    GoogLeNetGate,
+    build_gate,
+    person_log_odds,
+)
 from .late import LateFusionHead
 from .mixture import (
     BOX_RULES,
@@ -30,5 +37,6 @@ __all__ = [
     "gate_weights",
     "mixture_nll",
     "mixture_probs",
+    "person_log_odds",
     "switching_probs",
 ]

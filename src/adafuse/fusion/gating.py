@@ -9,7 +9,9 @@ Gate inputs (`GATE_INPUTS`): ``"regions"`` is the paper's gate, which sees the r
 ``"regions+frame"`` also gives the CifarNet gate each expert's frame context, the mean of its
 whole backbone feature map (C values per expert and image, the same for every region of the
 frame): how dark, blurred or sunlit the frame looks to each sensor, which a region's own
-window does not always show.
+window does not always show; ``"regions+scores"`` also gives it each expert's person
+log-odds for the region (log p_person - log p_background, one value per expert): what each
+expert concluded, besides the maps it concluded it from.
 """
 
 from __future__ import annotations
@@ -20,9 +22,9 @@ import torch
 from torch import Tensor, nn
 
 __all__ = ["GATES", "GATE_INPUTS", "CifarNetGate", "GoogLeNetGate", "build_gate",
-           "concat_features", "region_mlp"]
+           "concat_features", "person_log_odds", "region_mlp"]
 
-GATE_INPUTS = ("regions", "regions+frame")
+GATE_INPUTS = ("regions", "regions+frame", "regions+scores")
 
 
 def concat_features(features: Sequence[Tensor], present: Tensor | None = None) -> Tensor:
@@ -37,6 +39,13 @@ def concat_features(features: Sequence[Tensor], present: Tensor | None = None) -
     return torch.cat(blocks, dim=1)
 
 
+def person_log_odds(expert_probs: Tensor, limit: float = 10.0) -> Tensor:
+    """(R, M, 2) experts' class probabilities -> (R, M) log p_person - log p_background, the
+    gate's score input, clamped to +-``limit`` (a saturated softmax would give +-inf)."""
+    logp = torch.log(expert_probs.clamp_min(1e-12))
+    return (logp[..., 1] - logp[..., 0]).clamp(-limit, limit)
+
+
 def region_mlp(in_features: int, hidden: int, out_features: int) -> nn.Sequential:
     """flatten -> FC ``hidden`` + ReLU -> FC ``out_features``: the paper's two-layer head on
     flattened region maps, shared by the CifarNet gate and late fusion."""
@@ -49,7 +58,8 @@ class CifarNetGate(nn.Module):
 
     With ``frame_context`` the first layer also reads each expert's frame context (M blocks
     of C values after the M*C*P*P region values), so the gate can tell the frame's conditions
-    from the window's content.
+    from the window's content. With ``expert_scores`` it also reads the M experts' person
+    log-odds of the region (after the region values and any frame context).
 
     Args:
         num_experts: M.
@@ -57,25 +67,31 @@ class CifarNetGate(nn.Module):
         pool_size: P (6).
         hidden: width of the hidden layer (64 in the paper).
         frame_context: whether `forward` takes the experts' frame context.
+        expert_scores: whether `forward` takes the experts' person log-odds.
     """
 
     def __init__(self, *, num_experts: int, feature_channels: int = 64, pool_size: int = 6,
-                 hidden: int = 64, frame_context: bool = False) -> None:
+                 hidden: int = 64, frame_context: bool = False,
+                 expert_scores: bool = False) -> None:
         super().__init__()
         if num_experts < 2:
             raise ValueError(f"a gate needs at least 2 experts, got {num_experts}")
         self.num_experts = num_experts
         self.frame_context = bool(frame_context)
+        self.expert_scores = bool(expert_scores)
         in_features = num_experts * feature_channels * pool_size**2
         if self.frame_context:
             in_features += num_experts * feature_channels
+        if self.expert_scores:
+            in_features += num_experts
         self.layers = region_mlp(in_features, hidden, num_experts)
 
     def forward(self, features: Sequence[Tensor], present: Tensor | None = None,
-                context: Sequence[Tensor] | None = None) -> Tensor:
+                context: Sequence[Tensor] | None = None, scores: Tensor | None = None
+                ) -> Tensor:
         """M tensors (R, C, P, P) [and with ``frame_context`` M tensors (R, C), each region's
-        frame context per expert] -> (R, M) gate logits. ``present`` zeroes missing experts'
-        blocks of both."""
+        frame context per expert; with ``expert_scores`` (R, M) person log-odds] -> (R, M)
+        gate logits. ``present`` zeroes missing experts' blocks of all of them."""
         x = concat_features(features, present).flatten(1)
         if self.frame_context:
             if context is None or len(context) != self.num_experts:
@@ -83,7 +99,16 @@ class CifarNetGate(nn.Module):
                                  "experts; pass context (one (R, C) tensor per expert)")
             x = torch.cat([x, concat_features(context, present)], dim=1)
         elif context is not None:
-            raise ValueError("this gate (the paper's) reads regions only; context given")
+            raise ValueError("this gate reads no frame context; context given")
+        if self.expert_scores:
+            if scores is None or scores.shape != (x.shape[0], self.num_experts):
+                raise ValueError(f"this gate reads its {self.num_experts} experts' person "
+                                 "log-odds; pass scores of shape (R, M)")
+            if present is not None:
+                scores = scores * present.to(scores.dtype)
+            x = torch.cat([x, scores], dim=1)
+        elif scores is not None:
+            raise ValueError("this gate reads no expert scores; scores given")
         return self.layers(x)
 
 
@@ -117,12 +142,15 @@ class GoogLeNetGate(nn.Module):
         )
 
     frame_context = False
+    expert_scores = False
 
     def forward(self, features: Sequence[Tensor], present: Tensor | None = None,
-                context: Sequence[Tensor] | None = None) -> Tensor:
+                context: Sequence[Tensor] | None = None, scores: Tensor | None = None
+                ) -> Tensor:
         """M tensors (R, C, P, P) -> (R, M) gate logits."""
-        if context is not None:
-            raise ValueError("the GoogLeNet-xxs gate reads regions only; context given")
+        if context is not None or scores is not None:
+            raise ValueError("the GoogLeNet-xxs gate reads regions only; context or scores "
+                             "given")
         return self.layers(concat_features(features, present))
 
 
@@ -151,4 +179,5 @@ def build_gate(arch: str, num_experts: int, feature_channels: int, pool_size: in
         raise ValueError(f"gate input {gate_input!r} is built for CifarNet experts only, "
                          f"not {arch!r}")
     return gate(num_experts=num_experts, feature_channels=feature_channels,
-                pool_size=pool_size, frame_context=True)
+                pool_size=pool_size, frame_context=gate_input == "regions+frame",
+                expert_scores=gate_input == "regions+scores")
