@@ -218,10 +218,9 @@ def test_fast_path_of_other_heads_equals_the_evaluation(tiny_data):
         _compare(fast(*given), Detector(model=model, color_order="bgr", fast=False)(*given))
 
 
-def test_a_frame_context_gate_takes_the_fast_path_and_equals_the_evaluation(tiny_data):
-    model = random_model(method="mode", seed=3, gate_input="regions+frame")
-    fast = Detector(model=model, color_order="bgr")
-    assert fast._flat is not None and fast._flat.context_weight is not None
+def _assert_fast_path_equals_evaluation(tiny_data, model, fast: Detector) -> None:
+    """``fast`` against the slow path and against `detect_all` on every test frame, with
+    both sensors and with RGB missing."""
     ds = MultiModalDataset(root=tiny_data, split="test", modalities=["rgb", "depth"])
     res = detect_all(ds, model.proposals.build(ds[0].size[0]), fused={"f": fast.fused},
                      device=torch.device("cpu"))
@@ -233,6 +232,15 @@ def test_a_frame_context_gate_takes_the_fast_path_and_equals_the_evaluation(tiny
         np.testing.assert_allclose(a.scores, frame.result.det_scores, atol=1e-5)
         np.testing.assert_allclose(a.weights, frame.det_weights, atol=1e-5)
         _compare(fast(None, depth), ref(None, depth))
+
+
+def test_a_frame_context_gate_takes_the_fast_path_and_equals_the_evaluation(tiny_data):
+    model = random_model(method="mode", seed=3, gate_input="regions+frame")
+    fast = Detector(model=model, color_order="bgr")
+    assert fast._flat is not None and fast._flat.context_weight is not None
+    _assert_fast_path_equals_evaluation(tiny_data, model, fast)
+    ds = MultiModalDataset(root=tiny_data, split="test", modalities=["rgb", "depth"])
+    ref = Detector(model=model, color_order="bgr", fast=False)
     # Without its context block the gate's weights would differ: the context is used.
     flat = fast._flat
     rgb, depth = read_frame(tiny_data, ds.images[0])
@@ -250,17 +258,7 @@ def test_a_scores_gate_runs_the_structured_fast_path_and_equals_the_evaluation(t
     # The flat heads fold the gate's first layer into the experts' maps; this gate also reads
     # their scores, so the fast path keeps the heads as they are.
     assert fast._flat is None
-    ds = MultiModalDataset(root=tiny_data, split="test", modalities=["rgb", "depth"])
-    res = detect_all(ds, model.proposals.build(ds[0].size[0]), fused={"f": fast.fused},
-                     device=torch.device("cpu"))
-    ref = Detector(model=model, color_order="bgr", fast=False)
-    for rec, frame in zip(ds.images, res["f"].frames, strict=True):
-        rgb, depth = read_frame(tiny_data, rec)
-        a = fast(rgb, depth)
-        _compare(a, ref(rgb, depth))
-        np.testing.assert_allclose(a.scores, frame.result.det_scores, atol=1e-5)
-        np.testing.assert_allclose(a.weights, frame.det_weights, atol=1e-5)
-        _compare(fast(None, depth), ref(None, depth))
+    _assert_fast_path_equals_evaluation(tiny_data, model, fast)
 
 
 @pytest.mark.parametrize("method", ["mode", "late", None])
