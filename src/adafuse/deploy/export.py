@@ -112,7 +112,7 @@ class ExportableDetector(nn.Module):
             if self.fusion_head.frame_context:
                 extra["context"] = [o[3].expand(probs.shape[0], -1) * present[k].to(o[3].dtype)
                                     for k, o in enumerate(outs)]
-            if getattr(self.fusion_head, "expert_scores", False):
+            if self.fusion_head.expert_scores:
                 extra["scores"] = person_log_odds(probs) * mask.to(probs.dtype)
             logits = self.fusion_head(features, **extra)
             weights = torch.softmax(logits.masked_fill(~mask, float("-inf")), dim=1)

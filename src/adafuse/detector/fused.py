@@ -272,7 +272,7 @@ class FusedDetector(nn.Module):
             extra = {}
             if self.fusion_head.frame_context:
                 extra["context"] = frame_context(outputs, row_image, row_mask)
-            if getattr(self.fusion_head, "expert_scores", False):
+            if self.fusion_head.expert_scores:
                 scores = person_log_odds(probs)
                 if rows is not None:
                     # Regions that share a distinct RoI share its maps, hence its scores.

@@ -263,7 +263,7 @@ def fusion_training_step(
         extra = {}
         if detector.fusion_head.frame_context:
             extra["context"] = frame_context(outs, outs[0].region_image(), mask)
-        if getattr(detector.fusion_head, "expert_scores", False):
+        if detector.fusion_head.expert_scores:
             extra["scores"] = person_log_odds(probs) * mask.to(probs.dtype)
         logits = head(features, **extra)
         w = gate_weights(logits, mask)
