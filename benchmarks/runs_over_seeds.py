@@ -17,7 +17,7 @@ import statistics
 import sys
 from pathlib import Path
 
-CONDITIONS = ("bright_indoor", "dark_indoor", "motion_blur", "outdoor", "outdoor_far")
+from dataset_seeds import CONDITIONS
 
 
 def test_ap(run: Path, iou: str = "iou_0.6") -> dict[str, float]:
