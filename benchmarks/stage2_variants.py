@@ -48,7 +48,12 @@ from adafuse.engine.experts_io import load_expert_run, shared_proposals
 from adafuse.engine.fused_eval import detect_all
 from adafuse.engine.metrics import evaluate_by_condition
 from adafuse.engine.train_expert import dataset_conditions
-from adafuse.engine.train_fusion import build_fused_detector, flow_settings_for
+from adafuse.engine.train_fusion import (
+    build_fused_detector,
+    build_fusion_config,
+    build_fusion_optimizer,
+    flow_settings_for,
+)
 from adafuse.fusion import gate_weights, mixture_nll, person_log_odds
 from adafuse.ops import RegionSampler
 
@@ -125,12 +130,16 @@ def run(args: argparse.Namespace) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.json").write_text(json.dumps(vars(args), indent=1))
     device = torch.device("cpu")
+    # The benchmark's MoDE settings (sampling, dropout, AdamW groups) from the library's
+    # stage-2 config, so that the control is the library's stage 2 in all but the loop.
+    cfg = build_fusion_config(data=args.data, method="mode", experts=args.experts,
+                              out=args.out, iters=args.iters, optimizer="adamw", lr=args.lr,
+                              seed=args.seed, train_split=args.split)
     det = build_fused_detector("mode", runs)
     det.freeze_experts()
     for mod in det.fusion_head.modules():
         if hasattr(mod, "reset_parameters"):
             mod.reset_parameters()
-    gate_params = list(det.fusion_head.parameters())
     expert_params: list[nn.Parameter] = []
     for e in det.experts:
         if args.variant == "cls":
@@ -140,16 +149,14 @@ def run(args: argparse.Namespace) -> dict:
         elif args.variant == "res":
             e.head.cls_score = ResidualClassifier(e.head.cls_score)
             expert_params += list(e.head.cls_score.mlp.parameters())
-        e.set_dropout(relu_p=0.1, fc_p=0.5)
-    groups = [{"params": [p for p in gate_params if p.ndim > 1], "weight_decay": 0.0005},
-              {"params": [p for p in gate_params if p.ndim <= 1], "weight_decay": 0.0}]
+        e.set_dropout(relu_p=cfg.relu_dropout, fc_p=cfg.fc_dropout)
+    optimizer = build_fusion_optimizer(det.fusion_head, cfg)
     if expert_params:
-        groups.append({"params": expert_params, "lr": args.cls_lr,
-                       "weight_decay": args.cls_wd})
+        optimizer.add_param_group({"params": expert_params, "lr": args.cls_lr,
+                                   "weight_decay": args.cls_wd})
     bias = nn.Parameter(torch.zeros(()))
     if args.variant == "logodds":
-        groups.append({"params": [bias], "weight_decay": 0.0})
-    optimizer = torch.optim.AdamW(groups, lr=args.lr, betas=(0.9, 0.999))
+        optimizer.add_param_group({"params": [bias], "weight_decay": 0.0})
 
     mods = list(det.modalities)
     flow, scale = flow_settings_for(runs), runs[0].config.scale
@@ -157,16 +164,19 @@ def run(args: argparse.Namespace) -> dict:
                                annotations=index) for s in args.split.split("+")]
     train_set = parts[0] if len(parts) == 1 else ConcatDataset(parts)
     proposals = shared_proposals(runs, parts[0][0].size[0])
-    sampler = RegionSampler(regions_per_image=64, fg_fraction=0.25, hard_negative_fraction=0.5,
-                            hard_negative_pool=512)
+    sampler = RegionSampler(regions_per_image=cfg.regions_per_image,
+                            fg_fraction=cfg.fg_fraction,
+                            hard_negative_fraction=cfg.hard_negative_fraction,
+                            hard_negative_pool=cfg.hard_negative_pool)
     generator = torch.Generator().manual_seed(args.seed)
     loader_generator = torch.Generator().manual_seed(args.seed)
     experts = list(det.experts)
     step, start = 0, time.time()
     bar = tqdm(total=args.iters, desc=f"stage 2 ({args.variant})", unit="step")
     while step < args.iters:
-        loader = DataLoader(train_set, batch_size=2, shuffle=True, generator=loader_generator,
-                            collate_fn=collate_multimodal, num_workers=1)
+        loader = DataLoader(train_set, batch_size=cfg.images_per_batch, shuffle=True,
+                            generator=loader_generator, collate_fn=collate_multimodal,
+                            num_workers=1)
         for batch in loader:
             if step >= args.iters:
                 break
