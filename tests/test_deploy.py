@@ -19,7 +19,14 @@ from adafuse.data.flow import FlowSettings
 from adafuse.data.loader import DetectionDataset
 from adafuse.data.modalities import get_modality
 from adafuse.data.multimodal import MultiModalDataset
-from adafuse.deploy import Detector, MissingSensorError, ShippedModel, load_model, save_model
+from adafuse.deploy import (
+    STAGES,
+    Detector,
+    MissingSensorError,
+    ShippedModel,
+    load_model,
+    save_model,
+)
 from adafuse.deploy.inputs import FrameEncoder
 from adafuse.deploy.regions import AlignPrefilter, LinearPrefilter, RoIPoolPlan
 from adafuse.deploy.zoo import ProposalSettings, zoo_dir, zoo_names
@@ -182,7 +189,7 @@ def test_fast_path_equals_the_evaluation(tiny_data, method, arch):
         np.testing.assert_allclose(a.scores, frame.result.det_scores, atol=1e-5)
         np.testing.assert_allclose(a.boxes, frame.result.det_boxes, atol=1e-3)
         np.testing.assert_allclose(a.weights, frame.det_weights, atol=1e-5)
-        assert set(a.timings) == {"encode", "flow", "backbones", "heads", "gate", "nms"}
+        assert set(a.timings) == set(STAGES)
 
 
 def test_expert_threads_change_nothing_but_speed(tiny_data):
@@ -267,7 +274,9 @@ def test_the_fast_path_of_roi_align_experts_equals_the_evaluation(tiny_data, met
     model = random_model(mods, method=method, seed=1, arch="cifarnet-bn-align")
     fast = Detector(model=model, color_order="bgr")
     ref = Detector(model=model, color_order="bgr", fast=False)
-    assert fast._align and (fast._prefilters is None) == (method == "late")
+    pipeline = fast._pipelines[True]
+    assert fast._align and len(pipeline._prefilters) == len(mods)
+    assert bool(pipeline._late_tables) == (method == "late")
     # The channels-last backbones round differently, and these untrained experts give many
     # equal scores, whose NMS order float rounding decides; with the model's own backbones
     # the pre-filter path must give the evaluation's detections exactly.

@@ -13,7 +13,7 @@ import torch
 
 from adafuse.cli import main as cli_main
 from adafuse.core.errors import AdafuseError
-from adafuse.deploy import Detector, load_model, save_model
+from adafuse.deploy import STAGES, Detector, load_model, save_model
 from adafuse.deploy.annotate import VideoSink
 from adafuse.deploy.export import ExportableDetector, example_inputs
 from adafuse.deploy.sources import open_source
@@ -51,7 +51,7 @@ def test_detect_on_a_dataset_split_writes_coco_results_frames_and_video(tiny_dat
         assert video.get(cv2.CAP_PROP_FRAME_COUNT) == 2
     run = json.loads((out / "run.json").read_text())
     assert run["model"] == "mode-rgbd-cifarnet" and run["frames"] == 4
-    assert set(run["mean_stage_ms"]) == {"encode", "flow", "backbones", "heads", "gate", "nms"}
+    assert set(run["mean_stage_ms"]) == set(STAGES)
     # Never overwrites without --overwrite; never replaces what it did not write.
     assert cli_main(["detect", "--model", "mode-rgbd-cifarnet", "--input", str(tiny_data),
                      "--out", str(out), "--quiet"]) == 2

@@ -61,34 +61,28 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch import Tensor, nn
+from torch import Tensor
 
 from adafuse.core.errors import AdafuseError
 from adafuse.deploy.inputs import EncodedFrame, FrameEncoder, sensors_for
-from adafuse.deploy.regions import (
-    AlignPrefilter,
-    FlatHeads,
-    LinearPrefilter,
-    RoIPoolPlan,
-    head_is_linear,
-)
+from adafuse.deploy.regions import FlatHeads, LinearPrefilter, RoIPoolPlan, head_is_linear
 from adafuse.deploy.zoo import ShippedModel, load_model
-from adafuse.detector import FusedOutput, MissingSensorError, detections_from_output
-from adafuse.fusion import BOX_RULES, average_probs, fused_boxes, gate_weights, mixture_probs
+from adafuse.detector import (
+    PIPELINE_STAGES,
+    FusedOutput,
+    MissingSensorError,
+    RegionPipeline,
+    detections_from_output,
+)
+from adafuse.detector.tables import PREFILTER_MARGIN, probability_logit
+from adafuse.fusion import check_sensors, region_boxes
 from adafuse.models import ExpertOutput, FastRCNNExpert
-from adafuse.ops.align_table import AlignWindowTable
-from adafuse.ops.boxes import postprocess_detections
 from adafuse.ops.sampling import PERSON
 
 __all__ = ["STAGES", "Detector", "FrameDetections", "MissingSensorError"]
 
 # The timed stages of one frame, in order (seconds in `FrameDetections.timings`).
-STAGES = ("encode", "flow", "backbones", "heads", "gate", "nms")
-
-# Pre-filter margin in logit units. The pre-filter's logits differ from the exact head's by
-# float32 rounding (measured max 4e-6 on 640x480 frames); 0.02 is 5000 times that, so no
-# region the exact head scores above the threshold is ever dropped.
-PREFILTER_MARGIN = 0.02
+STAGES = ("encode", "flow", "backbones", *PIPELINE_STAGES)
 
 
 @dataclass
@@ -192,8 +186,7 @@ class _Entries:
     deltas: Tensor
     fused_probs: Tensor
     weights: Tensor
-    gate_logits: Tensor | None = None
-    late_logits: Tensor | None = None
+    head_output: Tensor | None = None
 
 
 class Detector:
@@ -247,20 +240,30 @@ class Detector:
         self.encoder = FrameEncoder(modalities=model.modalities, scale=model.scale,
                                     flow=model.flow, color_order=color_order,
                                     depth_unit=depth_unit, on_bad_sensor=on_bad_sensor)
-        # The pre-filter needs every expert's class layer to read the pooled maps linearly,
-        # and a fusion whose score is bounded by the experts' (not late fusion).
-        prefilter = AlignPrefilter if self._align else LinearPrefilter
-        self._prefilters = ([prefilter.from_head(e.head) for e in self.experts]
-                            if all(head_is_linear(e.head) for e in self.experts)
-                            and model.method != "late" else None)
-        if self._align and self._prefilters is not None:
-            self._prefilters = [f.to(self.device) for f in self._prefilters]
+        # The evaluation's region path (`RegionPipeline`): with candidates (the fast path of
+        # RoI Align experts) and without (the reference, fast=False).
+        singles = () if self.fused is not None else (model.modalities[0],)
+        detectors = {model.name: self.fused} if self.fused is not None else {}
+        experts = dict(zip(model.modalities, self.experts, strict=True))
+        self._pipelines = {
+            candidates: RegionPipeline(experts=experts, detectors=detectors, singles=singles,
+                                       score_threshold=self.score_threshold,
+                                       nms_threshold=self.nms_threshold,
+                                       max_detections=self.max_detections,
+                                       candidates=candidates)
+            for candidates in (True, False)}
+        # RoI max pooling's fast path: the pre-filter needs every expert's class layer to read
+        # the pooled maps linearly, and a fusion bounded by its experts (not late fusion).
+        self._prefilters = ([LinearPrefilter.from_head(e.head) for e in self.experts]
+                            if not self._align and all(head_is_linear(e.head)
+                                                       for e in self.experts)
+                            and (self.fused is None or self.fused.rule.bounded_by_experts)
+                            else None)
         head = model.fusion_head
         self._flat = (FlatHeads(experts=self.experts, fusion_head=head).to(self.device)
                       if not self._align and FlatHeads.applies(self.experts, head) else None)
         self._regions: dict[tuple[int, int], Tensor] = {}
         self._plans: dict[tuple[int, int, int, int], RoIPoolPlan] = {}
-        self._align_tables: dict[tuple, AlignWindowTable] = {}
         self._lock = threading.Lock()  # expert threads may ask for the same plan
         self._expert_threads = expert_threads
         self._pool = (self._expert_pool(expert_threads) if self.fast and not self._align
@@ -341,14 +344,8 @@ class Detector:
                                      "renormalises over the sensors present)")
         if len(missing) == len(mods):
             raise MissingSensorError(f"every sensor model {self.name!r} reads is missing")
-        if self.fused.method == "late":
-            raise MissingSensorError(
-                f"late fusion needs every sensor, but {', '.join(missing)} is missing; its "
-                "classifier was fitted to all experts' features (use mode or average, which "
-                "renormalise over the sensors present)")
-        if self.fused.box_source not in BOX_RULES and self.fused.box_source in missing:
-            raise MissingSensorError(f"boxes come from the {self.fused.box_source} expert, "
-                                     "whose sensor is missing (use box source 'gated')")
+        check_sensors(self.fused.rule, torch.tensor([list(present)]), self.fused.box_source,
+                      mods)
 
     def _expert_pool(self, expert_threads: int | None) -> ThreadPoolExecutor | None:
         """Threads that run the experts side by side, one torch thread each, or None.
@@ -410,32 +407,6 @@ class Detector:
             self._plans[key] = plan.to(self.device)
         return self._plans[key]
 
-    def _align_table_for(self, k: int, size: tuple[int, int], feature_size: tuple[int, int]
-                         ) -> AlignWindowTable:
-        """Expert k's pre-filter table of this frame size's windows (built once)."""
-        f = self._prefilters[k]
-        key = (*size, *feature_size, f.pool_size, f.spatial_scale)
-        regions = self._regions_for(size)
-        with self._lock:
-            if key not in self._align_tables:
-                self._align_tables[key] = f.table(regions, tuple(feature_size))
-            return self._align_tables[key]
-
-    def _expert_outputs_reference(self, frame: EncodedFrame, regions: Tensor,
-                                  timings: dict[str, float]) -> dict[int, ExpertOutput]:
-        """Every present expert on every region, exactly as `detect_all` runs it."""
-        outs = {}
-        for k, (m, e) in enumerate(zip(self.modalities, self.experts, strict=True)):
-            if m not in frame.images:
-                continue
-            t0 = time.perf_counter()
-            fmap = e.backbone(frame.images[m].to(self.device))
-            t1 = time.perf_counter()
-            outs[k] = e.score_feature_map(fmap, [regions])
-            timings["backbones"] += t1 - t0
-            timings["heads"] += time.perf_counter() - t1
-        return outs
-
     def _expert_tables(self, k: int, image: Tensor, size: tuple[int, int]
                        ) -> tuple[RoIPoolPlan, Tensor, Tensor | None, float, float, Tensor]:
         """Expert k's backbone (channels-last), pooling table and pre-filter logits; returns
@@ -473,7 +444,7 @@ class Detector:
         timings["heads"] += wall - backbones
         if self._prefilters is not None:
             best = torch.stack([r[2] for r in done.values()]).amax(dim=0)
-            floor = LinearPrefilter.logit(max(self.score_threshold, 1e-6)) - PREFILTER_MARGIN
+            floor = probability_logit(self.score_threshold) - PREFILTER_MARGIN
             rows = torch.nonzero(best > floor).squeeze(1)
         else:
             rows = torch.arange(plan.num_distinct, device=self.device)
@@ -493,8 +464,8 @@ class Detector:
 
     def _keep(self, probs: Tensor, present: list[bool]) -> Tensor | None:
         """(n,) bool: some present expert scores the entry above the threshold (None: no
-        pruning, for late fusion). probs: (n, M, C)."""
-        if self.model.method == "late":
+        pruning, for a rule not bounded by its experts). probs: (n, M, C)."""
+        if self.fused is not None and not self.fused.rule.bounded_by_experts:
             return None
         idx = [k for k, p in enumerate(present) if p]
         return probs[:, idx, PERSON].amax(dim=1) > self.score_threshold
@@ -502,8 +473,9 @@ class Detector:
     def _entries_flat(self, plan: RoIPoolPlan, tables: dict[int, Tensor], rows: Tensor,
                       present: list[bool], frames: dict[int, Tensor],
                       timings: dict[str, float]) -> _Entries:
-        """Experts and fusion per distinct window with `FlatHeads` (CifarNet): the
-        arithmetic of FusedDetector.fuse on features kept in the gathered layout."""
+        """Experts and fusion per distinct window with `FlatHeads` (CifarNet): the heads and
+        the fusion head's first layer on features kept in the gathered layout, then the
+        model's rule."""
         t0 = time.perf_counter()
         flat, m = self._flat, len(self.experts)
         n, classes = int(rows.shape[0]), flat.num_classes
@@ -520,36 +492,21 @@ class Detector:
         keep = self._keep(probs, present)
         t1 = time.perf_counter()
         timings["heads"] += t1 - t0
-        method = self.model.method
         fusion = flat.fusion_logits(terms, frames) if terms else None
         if keep is not None:
             rows, probs, deltas = rows[keep], probs[keep], deltas[keep]
             fusion = None if fusion is None else fusion[keep]
         n = int(rows.shape[0])
-        if method is None:
-            timings["gate"] += time.perf_counter() - t1
+        if self.fused is None:
+            timings["fusion"] += time.perf_counter() - t1
             return _Entries(rows=rows, expert_probs=probs, deltas=deltas,
                             fused_probs=probs[:, 0],
                             weights=torch.ones((n, 1), device=self.device))
         mask = torch.tensor(present, device=self.device).expand(n, m)
-        gate_logits = late_logits = None
-        # As FusedDetector.fuse, rule by rule.
-        if method in ("mode", "switching"):
-            gate_logits = fusion
-            weights = gate_weights(gate_logits, mask)
-            if method == "switching":
-                weights = nn.functional.one_hot(weights.argmax(dim=1), m).to(probs.dtype)
-            fused = mixture_probs(weights, probs)
-        elif method == "average":
-            fused = average_probs(probs, mask)
-            weights = mask.to(probs.dtype) / mask.sum(dim=1, keepdim=True)
-        else:
-            late_logits = fusion
-            fused = torch.softmax(late_logits, dim=1)
-            weights = torch.full((n, m), 1.0 / m, dtype=probs.dtype, device=self.device)
-        timings["gate"] += time.perf_counter() - t1
-        return _Entries(rows=rows, expert_probs=probs, deltas=deltas, fused_probs=fused,
-                        weights=weights, gate_logits=gate_logits, late_logits=late_logits)
+        fused = self.fused.rule.combine(probs, mask, fusion)
+        timings["fusion"] += time.perf_counter() - t1
+        return _Entries(rows=rows, expert_probs=probs, deltas=deltas, fused_probs=fused.probs,
+                        weights=fused.weights, head_output=fusion)
 
     def _entries_structured(self, plan: RoIPoolPlan, tables: dict[int, Tensor], rows: Tensor,
                             present: list[bool], regions: Tensor, frames: dict[int, Tensor],
@@ -594,16 +551,16 @@ class Detector:
         # probabilities and weights (boxes are recomputed per window afterwards).
         out = self.fused.fuse(full, [regions[plan.first[rows]]],
                               torch.tensor(present, device=self.device))
-        timings["gate"] += time.perf_counter() - t1
+        timings["fusion"] += time.perf_counter() - t1
         return _Entries(rows=rows, expert_probs=out.expert_probs, deltas=deltas,
                         fused_probs=out.fused_probs, weights=out.weights,
-                        gate_logits=out.gate_logits, late_logits=out.late_logits)
+                        head_output=out.head_output)
 
     def _detect_fast(self, frame: EncodedFrame, regions: Tensor, present: list[bool],
                      timings: dict[str, float]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """The fast path: experts and fusion once per distinct rounded window (identical
-        pooled maps give identical outputs), boxes per window. Returns boxes, scores,
-        weights and frame weights as `detect_encoded` does."""
+        """The fast path of RoI max pooling experts: experts and fusion once per distinct
+        rounded window (identical pooled maps give identical outputs), boxes per window.
+        Returns boxes, scores, weights and frame weights as `detect_encoded` does."""
         plan, tables, rows, frames = self._tables(frame, timings)
         size, m, thr = frame.size, len(self.modalities), self.score_threshold
         if self._flat is not None:
@@ -619,93 +576,50 @@ class Detector:
         chosen = torch.nonzero(at >= 0).squeeze(1)
         at, regs = at[chosen], regions[chosen]
         if chosen.shape[0] == 0:
-            timings["gate"] += time.perf_counter() - t1
+            timings["fusion"] += time.perf_counter() - t1
             return (torch.zeros((0, 4)), torch.zeros(0), torch.zeros((0, m)),
                     torch.full((m,), float("nan")) if self.fused is not None else torch.ones(1))
         deltas = entries.deltas[at]
         expert_boxes = torch.stack([e.person_boxes(deltas[:, k], [regs]) for k, e in
                                     enumerate(self.experts)], dim=1)
         weights = entries.weights[at]
-        source = self.model.box_source
-        if self.fused is None or source not in BOX_RULES:
-            boxes = expert_boxes[:, 0 if self.fused is None else self.modalities.index(source)]
-        else:
-            boxes = fused_boxes(weights, entries.expert_probs[at][:, :, PERSON],
-                                expert_boxes, source)
+        expert_probs = entries.expert_probs[at]
+        boxes = (expert_boxes[:, 0] if self.fused is None else
+                 region_boxes(weights, expert_probs, expert_boxes, self.model.box_source,
+                              self.modalities))
         fused = FusedOutput(
             fused_probs=entries.fused_probs[at], weights=weights,
-            gate_logits=None if entries.gate_logits is None else entries.gate_logits[at],
-            late_logits=None if entries.late_logits is None else entries.late_logits[at],
-            expert_probs=entries.expert_probs[at], expert_boxes=expert_boxes, boxes=boxes,
+            head_output=None if entries.head_output is None else entries.head_output[at],
+            expert_probs=expert_probs, expert_boxes=expert_boxes, boxes=boxes,
             regions_per_image=(int(chosen.shape[0]),))
         t2 = time.perf_counter()
-        timings["gate"] += t2 - t1
+        timings["fusion"] += t2 - t1
         d = detections_from_output(fused, size, [size], thr, self.nms_threshold,
                                    self.max_detections)[0]
         timings["nms"] = time.perf_counter() - t2
         return d.boxes, d.scores, d.weights, d.frame_weights
 
-    def _detect_align(self, frame: EncodedFrame, regions: Tensor, present: list[bool],
-                      timings: dict[str, float]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """The fast path of RoI Align experts: the backbones (channels-last), the exact
-        pre-filter on every window, then `_detect_reference`'s heads and fusion on the windows
-        that can pass the threshold."""
+    def _detect_pipeline(self, frame: EncodedFrame, regions: Tensor, present: list[bool],
+                         timings: dict[str, float]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """The evaluation's region path (`RegionPipeline`) after the backbones: with
+        candidates for RoI Align experts (``fast``: the backbones on channels-last weights),
+        every window otherwise (``fast=False``, the reference)."""
         fmaps = {}
         for k, m in enumerate(self.modalities):
             if m in frame.images:
                 t0 = time.perf_counter()
-                x = frame.images[m].to(self.device).contiguous(memory_format=torch.channels_last)
-                fmaps[k] = self._backbones[k](x)
+                x = frame.images[m].to(self.device)
+                if self.fast:
+                    fmaps[m] = self._backbones[k](x.contiguous(memory_format=torch.channels_last))
+                else:
+                    fmaps[m] = self.experts[k].backbone(x)
                 timings["backbones"] += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        if self._prefilters is not None:
-            best = torch.stack([
-                self._prefilters[k].logits(f, self._align_table_for(k, frame.size, f.shape[-2:]))
-                for k, f in fmaps.items()]).amax(dim=0)
-            floor = LinearPrefilter.logit(max(self.score_threshold, 1e-6)) - PREFILTER_MARGIN
-            regions = regions[best > floor]
-        outs = {k: self.experts[k].score_feature_map(f, [regions]) for k, f in fmaps.items()}
-        timings["heads"] += time.perf_counter() - t0
-        return self._detections_reference(outs, frame, regions, present, timings)
-
-    def _detect_reference(self, frame: EncodedFrame, regions: Tensor, present: list[bool],
-                          timings: dict[str, float]) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """`adafuse.engine.fused_eval.detect_all`'s computation for one frame."""
-        outs = self._expert_outputs_reference(frame, regions, timings)
-        return self._detections_reference(outs, frame, regions, present, timings)
-
-    def _detections_reference(self, outs: dict[int, ExpertOutput], frame: EncodedFrame,
-                              regions: Tensor, present: list[bool], timings: dict[str, float]
-                              ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """Threshold, fusion and NMS of the present experts' outputs on ``regions``."""
-        size, m, thr = frame.size, len(self.modalities), self.score_threshold
-        t0 = time.perf_counter()
+        out = self._pipelines[self.fast](fmaps, regions, frame.size,
+                                         dict(zip(self.modalities, present, strict=True)),
+                                         timings)
+        d = next(iter(out.values()))
         if self.fused is None:
-            out, e = outs[0], self.experts[0]
-            det = postprocess_detections(e.person_boxes(out.box_deltas, [regions]),
-                                         out.class_probs[:, PERSON], size, thr,
-                                         self.nms_threshold, self.max_detections)
-            timings["nms"] = time.perf_counter() - t0
-            return det.boxes, det.scores, torch.ones((len(det), 1)), torch.ones(1)
-        regs = regions
-        if self.fused.method != "late":
-            best = torch.stack([o.class_probs[:, PERSON] for o in outs.values()]).amax(0)
-            keep = best > thr
-            outs = {k: o.select(keep) for k, o in outs.items()}
-            regs = regions[keep]
-        n = int(regs.shape[0])
-        if n == 0:
-            timings["gate"] = time.perf_counter() - t0
-            return (torch.zeros((0, 4)), torch.zeros(0), torch.zeros((0, m)),
-                    torch.full((m,), float("nan")))
-        full = [outs[k] if k in outs else _placeholder(e, n, self.device)
-                for k, e in enumerate(self.experts)]
-        fused = self.fused.fuse(full, [regs], torch.tensor(present, device=self.device))
-        t1 = time.perf_counter()
-        timings["gate"] = t1 - t0
-        d = detections_from_output(fused, size, [size], thr, self.nms_threshold,
-                                   self.max_detections)[0]
-        timings["nms"] = time.perf_counter() - t1
+            return d.boxes, d.scores, torch.ones((len(d.scores), 1)), torch.ones(1)
         return d.boxes, d.scores, d.weights, d.frame_weights
 
     # no_grad, not inference_mode: the experts' heads memoise their window tensors by version
@@ -724,8 +638,7 @@ class Detector:
             raise MissingSensorError(f"{exc}; dropped: " + "; ".join(
                 f"{k}: {v}" for k, v in frame.bad_sensors.items())) from None
         regions = self._regions_for(frame.size)
-        run = (self._detect_reference if not self.fast
-               else self._detect_align if self._align else self._detect_fast)
+        run = self._detect_fast if self.fast and not self._align else self._detect_pipeline
         boxes, scores, weights, frame_weights = run(frame, regions, present, timings)
         # Back to the pixels of the frame as given (the model may resize it).
         sy = frame.input_size[0] / frame.size[0]

@@ -19,22 +19,14 @@ detector's time. Two facts make the same numbers much cheaper:
    (nor enter MoDE's gate, see `adafuse.engine.fused_eval`), so only the few others get the
    exact head; the filter keeps a margin far above float32 rounding, so it never drops a
    region the exact head would keep.
-3. The same holds for RoI Align experts (`AlignPrefilter`): RoI Align is linear in the map, so
-   the logit is the RoI Align of 36 per-bin score maps, one map per bin. And RoI Align's
-   bilinear weights are separable: a bin's value is (row weights) x map x (column weights),
-   where the row weights depend only on the window's rows and the column weights only on its
-   columns. A camera's windows have few distinct row intervals (~190 at 320x240) and column
-   intervals (~1400), so two matrix products give the logit of every (rows, columns) pair
-   and each window gathers its own (`adafuse.ops.align_table.AlignWindowTable`): ~25x
-   faster than torchvision's ``ps_roi_align`` over the ~24k windows, the same numbers up to
-   float32 rounding.
+3. The same holds for RoI Align experts (`adafuse.detector.tables.AlignPrefilter`, used by
+   `adafuse.detector.RegionPipeline`, the evaluation's and the detector's path for them).
 
 Boxes are (R, 4) float32 ``(x1, y1, x2, y2)`` input pixels; feature maps (1, C, H', W').
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,11 +34,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from adafuse.models.fast_rcnn import ALIGN_SAMPLING_RATIO, FastRCNNHead
-from adafuse.ops.align_table import AlignWindowTable
+from adafuse.detector.tables import AlignPrefilter, head_is_linear
+from adafuse.models.fast_rcnn import FastRCNNHead
 
 __all__ = ["AlignPrefilter", "FlatHeads", "LinearPrefilter", "RoIPoolPlan",
            "bins_last_weight", "head_is_linear"]
+
+# (AlignPrefilter and head_is_linear live with the evaluation's region path, which both
+# the evaluation and `adafuse.Detector` run; imported here for the max-pooling path.)
 
 
 def _round_half_away(x: np.ndarray) -> np.ndarray:
@@ -200,14 +195,6 @@ class RoIPoolPlan:
         return table.index_select(0, index.reshape(-1)).view(index.shape[0], -1)
 
 
-def head_is_linear(head: FastRCNNHead) -> bool:
-    """Whether the head's class layer reads the pooled maps directly (CifarNet: no 1x1 conv,
-    no hidden FC layer; dropout is the identity in eval mode)."""
-    if not isinstance(head.conv, nn.Identity):
-        return False
-    return all(isinstance(m, nn.Flatten | nn.Dropout) for m in head.fc)
-
-
 @dataclass
 class LinearPrefilter:
     """Per-region person-minus-background logits of a linear head from a pooling table.
@@ -240,65 +227,6 @@ class LinearPrefilter:
         return (F.embedding_bag(plan.bin_index, proj.reshape(-1, 1), mode="sum")[:, 0]
                 + self.bias)
 
-    @staticmethod
-    def logit(probability: float) -> float:
-        """The logit difference at which the person probability is ``probability``."""
-        return math.log(probability / (1.0 - probability))
-
-
-@dataclass
-class AlignPrefilter:
-    """`LinearPrefilter` for a linear head on RoI Align maps: exact logits of every window at a
-    fraction of the pooling's cost.
-
-    RoI Align is linear in the feature map, so the person-minus-background logit of a window
-    is the sum over bins (i, j) of bin (i, j)'s RoI Align of one score map, the map seen
-    through that bin's weights (a 1x1 convolution with P*P outputs). That is
-    position-sensitive RoI Align (`torchvision.ops.ps_roi_align`, R-FCN's pooling) with one
-    channel per bin, P*P channels instead of C per window; `AlignWindowTable` computes it for
-    all windows at once.
-
-    Args:
-        weight: (P*P, C, 1, 1) the class layer's person row minus its background row, one
-            1x1 filter per bin.
-        bias: the bias difference.
-        pool_size: P. spatial_scale: 1 / the backbone's stride.
-    """
-
-    weight: Tensor
-    bias: float
-    pool_size: int
-    spatial_scale: float
-
-    @classmethod
-    def from_head(cls, head: FastRCNNHead, person: int = 1) -> AlignPrefilter:
-        if not head_is_linear(head) or head.pooling != "align":
-            raise ValueError("the RoI Align pre-filter needs a linear head on RoI Align maps")
-        w = head.cls_score.weight.detach().float()
-        b = head.cls_score.bias.detach().float()
-        c, p, _ = head.feature_shape
-        diff = (w[person] - w[1 - person]).reshape(c, p * p).t()
-        return cls(weight=diff.reshape(p * p, c, 1, 1).contiguous(),
-                   bias=float(b[person] - b[1 - person]), pool_size=p,
-                   spatial_scale=head.spatial_scale)
-
-    def to(self, device: torch.device) -> AlignPrefilter:
-        self.weight = self.weight.to(device)
-        return self
-
-    def table(self, boxes: Tensor, feature_size: tuple[int, int]) -> AlignWindowTable:
-        """The window table `logits` reads, for ``boxes`` (R, 4) on an (H', W') map: build it
-        once per camera and feature-map size."""
-        return AlignWindowTable.build(boxes=boxes.to(self.weight.device),
-                                      feature_size=feature_size, pool_size=self.pool_size,
-                                      spatial_scale=self.spatial_scale,
-                                      sampling_ratio=ALIGN_SAMPLING_RATIO)
-
-    def logits(self, feature_map: Tensor, table: AlignWindowTable) -> Tensor:
-        """(R,) float32 logit differences of the table's windows on a (1, C, H', W') map; the
-        head's logits up to float32 rounding (~1e-5: the sums are in another order)."""
-        scores = F.conv2d(feature_map.float(), self.weight)[0]  # (P*P, H', W')
-        return table.sum_over_bins(scores) + self.bias
 
 
 def bins_last_weight(weight: Tensor, channels: int, pool: int) -> Tensor:

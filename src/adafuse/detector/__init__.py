@@ -11,9 +11,14 @@ from .fused import (
     frame_context,
     gate_input_of,
 )
+from .pipeline import PIPELINE_STAGES, FrameOutput, RegionPipeline, uses_table
 
 __all__ = [
     "FUSION_METHODS",
+    "PIPELINE_STAGES",
+    "FrameOutput",
+    "RegionPipeline",
+    "uses_table",
     "FusedDetections",
     "FusedDetector",
     "FusedOutput",

@@ -19,6 +19,10 @@ posterior boxes keep working when any sensor is missing; docs/results.md measure
 
 Missing sensors: ``present`` (M,) bool marks the experts whose sensor delivered the frame. MoDE,
 switching and average renormalise over the present experts; late fusion cannot and raises.
+
+The arithmetic of each rule is `adafuse.fusion.rules`'s (`FusionRule.combine`,
+`fuse_regions`); this module gathers the experts' outputs for it and runs the fusion head. A
+rule of your own: ``FusedDetector(..., rule=MyRule(head))``.
 """
 
 from __future__ import annotations
@@ -32,13 +36,14 @@ from torch import Tensor, nn
 from adafuse.core.errors import AdafuseError
 from adafuse.fusion import (
     BOX_RULES,
+    FusionRule,
     LateFusionHead,
-    average_probs,
+    MissingSensorError,
     build_gate,
-    fused_boxes,
-    gate_weights,
-    mixture_probs,
-    person_log_odds,
+    build_rule,
+    check_sensors,
+    fuse_regions,
+    run_fusion_head,
 )
 from adafuse.models.expert import ExpertOutput, FastRCNNExpert
 from adafuse.ops.boxes import postprocess_detections
@@ -51,10 +56,6 @@ __all__ = ["FUSION_METHODS", "FusedDetections", "FusedDetector", "FusedOutput",
 FUSION_METHODS = ("mode", "late", "average", "switching")
 
 
-class MissingSensorError(AdafuseError, ValueError):
-    """A fusion method that needs every sensor was given a frame with one missing."""
-
-
 @dataclass
 class FusedOutput:
     """Per-region outputs of `FusedDetector.forward` (R regions of all images, image order).
@@ -64,8 +65,8 @@ class FusedOutput:
         weights: (R, M) the per-region weight of each expert in the fusion (gate for mode,
             one-hot for switching, uniform over present experts for average and late fusion);
             missing experts have weight 0.
-        gate_logits: (R, M) the gate's logits (mode, switching) or None.
-        late_logits: (R, C) late fusion's logits or None.
+        head_output: the fusion head's output: (R, M) gate logits (mode, switching), (R, C)
+            late fusion's logits, or None (average).
         expert_probs: (R, M, C) each expert's softmax output.
         expert_boxes: (R, M, 4) each expert's regressed person box, input pixels.
         boxes: (R, 4) the fused detector's boxes (see ``box_source``).
@@ -74,8 +75,7 @@ class FusedOutput:
 
     fused_probs: Tensor
     weights: Tensor
-    gate_logits: Tensor | None
-    late_logits: Tensor | None
+    head_output: Tensor | None
     expert_probs: Tensor
     expert_boxes: Tensor
     boxes: Tensor
@@ -131,17 +131,15 @@ def gate_input_of(head: nn.Module | None) -> str:
     return "regions+scores" if getattr(head, "expert_scores", False) else "regions"
 
 
-def frame_context(outputs: Sequence[ExpertOutput], image_index: Tensor, mask: Tensor
-                  ) -> list[Tensor]:
-    """Each expert's frame context per row: M tensors (N, C), row n the frame features of
-    image ``image_index[n]``, zeros where ``mask`` (N, M) marks the expert missing."""
+def frame_context(outputs: Sequence[ExpertOutput], image_index: Tensor) -> list[Tensor]:
+    """Each expert's frame context per row: M tensors (N, C), row n the frame features (the
+    mean of the expert's feature map) of image ``image_index[n]``."""
     context = []
-    for k, o in enumerate(outputs):
+    for o in outputs:
         if o.frame_features is None:
             raise ValueError("the gate reads the experts' frame context, but an expert output "
                              "has no frame_features")
-        context.append(o.frame_features[image_index] * mask[:, k].to(o.frame_features.dtype)
-                       .view(-1, 1))
+        context.append(o.frame_features[image_index])
     return context
 
 
@@ -156,6 +154,8 @@ class FusedDetector(nn.Module):
             `build_fusion_head` makes the right one.
         box_source: ``"gated"``, ``"posterior"`` (`adafuse.fusion.box_weights`) or one of
             ``modalities``.
+        rule: a `FusionRule` of your own instead of ``method``'s (its ``head`` is
+            ``fusion_head``); ``method`` is then its name.
     """
 
     def __init__(
@@ -166,19 +166,20 @@ class FusedDetector(nn.Module):
         method: str,
         fusion_head: nn.Module | None,
         box_source: str = "gated",
+        rule: FusionRule | None = None,
     ) -> None:
         super().__init__()
         if len(experts) != len(modalities) or len(experts) < 2:
             raise AdafuseError(f"need M >= 2 experts with one modality each, got "
                                f"{len(experts)} experts and modalities {list(modalities)}")
-        if method not in FUSION_METHODS:
+        if rule is None and method not in FUSION_METHODS:
             raise AdafuseError(f"unknown fusion method {method!r}; choose one of "
                                + ", ".join(FUSION_METHODS))
         shapes = {e.feature_shape for e in experts}
         if len(shapes) != 1:
             raise AdafuseError(f"experts have different region feature shapes {sorted(shapes)}; "
                                "fuse experts of one architecture")
-        if (fusion_head is None) != (method == "average"):
+        if rule is None and (fusion_head is None) != (method == "average"):
             need = "has no" if method == "average" else "needs a"
             raise AdafuseError(f"fusion method {method!r} {need} fusion head")
         if box_source not in BOX_RULES and box_source not in modalities:
@@ -186,9 +187,16 @@ class FusedDetector(nn.Module):
                                f"one of the modalities {', '.join(modalities)}")
         self.experts = nn.ModuleList(experts)
         self.modalities = tuple(modalities)
-        self.method = method
         self.fusion_head = fusion_head
         self.box_source = box_source
+        if rule is None:
+            rule = build_rule(method, fusion_head)
+        elif rule.head is None:
+            rule.head = fusion_head
+        elif rule.head is not fusion_head:
+            raise AdafuseError("the rule reads another head than fusion_head")
+        self.rule = rule
+        self.method = rule.name or method
 
     @property
     def num_experts(self) -> int:
@@ -222,7 +230,7 @@ class FusedDetector(nn.Module):
         return [e(x, proposals) for e, x in zip(self.experts, images, strict=True)]
 
     @staticmethod
-    def _head_inputs(outputs: Sequence[ExpertOutput], mask: Tensor, present: Tensor | None
+    def _head_inputs(outputs: Sequence[ExpertOutput], per_frame: bool
                      ) -> tuple[list[Tensor], Tensor | None, Tensor]:
         """The fusion head's input maps, one (N, C, P, P) tensor per expert, the row of
         each region in them (None: row r is region r) and the image of each row (N,).
@@ -230,89 +238,72 @@ class FusedDetector(nn.Module):
         When every expert keeps its maps per distinct RoI (eval mode on many windows) the
         experts pooled the same windows, so their ``feature_rows`` agree and the head needs
         one row per distinct RoI: a dense frame's gate then reads a fraction of the maps.
-        A missing sensor's maps are zeros, as in stage-2 sensor dropout.
         """
         rows = outputs[0].feature_rows
         region_image = outputs[0].region_image()
-        shared = (rows is not None and (present is None or present.dim() == 1)
+        shared = (rows is not None and per_frame
                   and all(o.feature_rows is not None and torch.equal(o.feature_rows, rows)
                           for o in outputs[1:]))
         if shared:
             distinct, rows = torch.unique(rows, return_inverse=True)
-            features = [o.distinct_features[distinct] for o in outputs]
-            if not bool(mask.all()):
-                # present is per frame here, so the mask is the same on every row.
-                features = [f * mask[0, k].to(f.dtype) for k, f in enumerate(features)]
             # A distinct RoI belongs to one image (the RoIs carry their batch index).
             distinct_image = torch.zeros(len(distinct), dtype=torch.int64,
                                          device=region_image.device)
             distinct_image[rows] = region_image
-            return features, rows, distinct_image
-        features = [o.features * mask[:, k].to(o.features.dtype).view(-1, 1, 1, 1)
-                    for k, o in enumerate(outputs)]
-        return features, None, region_image
+            return [o.distinct_features[distinct] for o in outputs], rows, distinct_image
+        return [o.features for o in outputs], None, region_image
+
+    def head_output(self, outputs: Sequence[ExpertOutput], present: Tensor | None = None
+                    ) -> Tensor | None:
+        """The fusion head's output for every region of ``outputs``: (R, M) gate logits or
+        (R, C) late-fusion logits; None without a head. ``present``: (M,) or (R, M) bool,
+        None = all present; a missing expert's maps are zeros."""
+        if self.fusion_head is None:
+            return None
+        probs = torch.stack([o.class_probs for o in outputs], dim=1)  # (R, M, C)
+        r, m = probs.shape[:2]
+        mask = (torch.ones((r, m), dtype=torch.bool, device=probs.device) if present is None
+                else present.to(device=probs.device, dtype=torch.bool).expand(r, m))
+        per_frame = present is None or present.dim() == 1
+        features, rows, row_image = self._head_inputs(outputs, per_frame)
+        if rows is not None:
+            # One frame's distinct RoIs: its presence on every row. Regions that share a
+            # distinct RoI share its maps, hence its scores.
+            row_mask = mask[:1].expand(len(row_image), m)
+            probs = probs.new_zeros((len(row_image), *probs.shape[1:])).index_copy_(
+                0, rows, probs)
+        else:
+            row_mask = mask
+        context = (frame_context(outputs, row_image)
+                   if getattr(self.fusion_head, "frame_context", False) else None)
+        out = run_fusion_head(self.fusion_head, features, row_mask, probs, context)
+        return out if rows is None else out[rows]
 
     def fuse(self, outputs: Sequence[ExpertOutput], proposals: Sequence[Tensor],
-             present: Tensor | None = None) -> FusedOutput:
+             present: Tensor | None = None, head_output: Tensor | None = None) -> FusedOutput:
         """Combine M experts' outputs for the regions ``proposals``.
 
-        ``present``: (M,) or (R, M) bool, None = all present.
+        ``present``: (M,) or (R, M) bool, None = all present. ``head_output``: the fusion
+        head's output on these regions when the caller has it already (the gate shared by
+        MoDE and switching); computed here otherwise.
         """
         m = self.num_experts
         probs = torch.stack([o.class_probs for o in outputs], dim=1)  # (R, M, C)
         r = probs.shape[0]
         mask = (torch.ones((r, m), dtype=torch.bool, device=probs.device) if present is None
                 else present.to(device=probs.device, dtype=torch.bool).expand(r, m))
-        if not bool(mask.any(dim=1).all()):
-            raise MissingSensorError("every sensor is missing for some frame: nothing to fuse")
-        features, rows, row_image = self._head_inputs(outputs, mask, present)
-        gate_logits = late_logits = None
-        if self.method in ("mode", "switching"):
-            row_mask = mask[0].expand(len(row_image), m) if rows is not None else mask
-            extra = {}
-            if self.fusion_head.frame_context:
-                extra["context"] = frame_context(outputs, row_image, row_mask)
-            if self.fusion_head.expert_scores:
-                scores = person_log_odds(probs)
-                if rows is not None:
-                    # Regions that share a distinct RoI share its maps, hence its scores.
-                    scores = scores.new_zeros((len(row_image), m)).index_copy_(0, rows, scores)
-                extra["scores"] = scores * row_mask.to(scores.dtype)
-            gate_logits = self.fusion_head(features, **extra)
-            gate_logits = gate_logits if rows is None else gate_logits[rows]
-            weights = gate_weights(gate_logits, mask)
-            if self.method == "switching":
-                weights = nn.functional.one_hot(weights.argmax(dim=1), m).to(probs.dtype)
-            fused = mixture_probs(weights, probs)
-        elif self.method == "average":
-            fused = average_probs(probs, mask)
-            weights = mask.to(probs.dtype) / mask.sum(dim=1, keepdim=True)
-        else:
-            if not bool(mask.all()):
-                missing = [n for n, p in zip(self.modalities, mask.all(dim=0), strict=True)
-                           if not bool(p)]
-                raise MissingSensorError(
-                    f"late fusion needs every sensor, but {', '.join(missing)} is missing; "
-                    "its classifier was fitted to all experts' features (use mode or average, "
-                    "which renormalise over the sensors present)")
-            late_logits = self.fusion_head(features)
-            late_logits = late_logits if rows is None else late_logits[rows]
-            fused = torch.softmax(late_logits, dim=1)
-            weights = torch.full((r, m), 1.0 / m, dtype=probs.dtype, device=probs.device)
+        check_sensors(self.rule, mask, self.box_source, self.modalities)
+        if head_output is None:
+            head_output = self.head_output(outputs, present)
         expert_boxes = torch.stack(
             [e.person_boxes(o.box_deltas, proposals) for e, o in zip(self.experts, outputs,
                                                                     strict=True)], dim=1)
-        if self.box_source in BOX_RULES:
-            boxes = fused_boxes(weights, probs[:, :, PERSON], expert_boxes, self.box_source)
-        else:
-            k = self.modalities.index(self.box_source)
-            if not bool(mask[:, k].all()):
-                raise MissingSensorError(f"boxes come from the {self.box_source} expert, whose "
-                                         "sensor is missing (use box source 'gated')")
-            boxes = expert_boxes[:, k]
-        return FusedOutput(fused_probs=fused, weights=weights, gate_logits=gate_logits,
-                           late_logits=late_logits, expert_probs=probs,
-                           expert_boxes=expert_boxes, boxes=boxes,
+        fusion = fuse_regions(self.rule, probs, mask, head_output, expert_boxes,
+                              box_source=self.box_source, modalities=self.modalities,
+                              check=False)
+        return FusedOutput(fused_probs=fusion.probs, weights=fusion.weights,
+                           head_output=head_output, expert_probs=probs,
+                           expert_boxes=expert_boxes, boxes=fusion.boxes,
                            regions_per_image=outputs[0].regions_per_image)
 
     def forward(self, images: Sequence[Tensor], proposals: Sequence[Tensor],

@@ -1,12 +1,13 @@
 """Detect with several fused detectors (and their experts alone) in one pass over a dataset.
 
-Running the experts is nearly all the cost (every expert scores ~36k sliding windows per
-640x480 frame), and every fusion method of one expert set reads the same expert outputs, so
-each frame's expert outputs are computed once and every detector fuses them.
+Every fusion method of one expert set reads the same expert outputs, so each frame's
+backbones run once and `adafuse.detector.RegionPipeline` gives every method's detections
+from them (the same computation as `adafuse detect`): candidates from the window tables,
+exact heads and fusion on those only.
 
 A missing sensor is simulated per frame by ``present_fn(frame_position, sample) -> (M_all,)
-bool`` over the dataset's modalities; experts whose sensor is missing still run (their output
-is simply not used). A method that cannot work without the missing sensor (that expert alone,
+bool`` over the dataset's modalities; experts whose sensor is missing do not run (their
+output would not be used). A method that cannot work without the missing sensor (that expert alone,
 late fusion, boxes taken from that expert) gets no detections on the frame, so every method's
 AP is over the same frames and people; ``skipped`` counts those frames.
 
@@ -16,6 +17,7 @@ present expert scores above the threshold (the candidates), NaN if there are non
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -25,12 +27,10 @@ from torch import Tensor
 from tqdm.auto import tqdm
 
 from adafuse.data.multimodal import MultiModalDataset, MultiModalSample
-from adafuse.detector import FusedDetector, MissingSensorError, detections_from_output
+from adafuse.detector import FusedDetector, RegionPipeline
 from adafuse.engine.metrics import ImageResult
 from adafuse.models import FastRCNNExpert
 from adafuse.ops import SlidingWindowProposals
-from adafuse.ops.boxes import postprocess_detections
-from adafuse.ops.sampling import PERSON
 
 __all__ = ["SCORE_THRESHOLD", "FrameRecord", "MethodResults", "detect_all"]
 
@@ -87,6 +87,8 @@ def detect_all(
     max_images: int | None = None,
     progress: bool = False,
     score_threshold: float = SCORE_THRESHOLD,
+    reference: bool = False,
+    timings: dict[str, float] | None = None,
 ) -> dict[str, MethodResults]:
     """Detections of every method on (evenly spaced ``max_images`` frames of) ``dataset``.
 
@@ -97,13 +99,15 @@ def detect_all(
             same modules as in ``experts`` (or as in the first detector naming a modality).
         experts: modality -> expert, also reported alone under the name ``"expert:<mod>"``.
         present_fn: per-frame sensor availability over ``dataset.modalities`` (default all).
+        reference: score every window with every expert (`RegionPipeline`'s reference path)
+            instead of the candidates; the same detections, slower.
+        timings: seconds per stage are added to it (``decode``, ``backbones`` and
+            `adafuse.detector.PIPELINE_STAGES`) when given.
     """
-    pool: dict[str, FastRCNNExpert] = dict(experts or {})
-    for name, det in fused.items():
-        for mod, e in zip(det.modalities, det.experts, strict=True):
-            if pool.setdefault(mod, e) is not e:
-                raise ValueError(f"detector {name!r} has another {mod} expert than the others; "
-                                 "one pass shares one expert per modality")
+    pipeline = RegionPipeline(experts=experts or {}, detectors=fused,
+                              singles=tuple(experts or {}), score_threshold=score_threshold,
+                              candidates=not reference)
+    pool = pipeline.experts
     missing = [m for m in pool if m not in dataset.modalities]
     if missing:
         raise ValueError(f"dataset lacks modalities {missing}")
@@ -118,75 +122,36 @@ def detect_all(
     positions = np.linspace(0, len(dataset) - 1, n).round().astype(int) if n else []
     windows: dict[tuple[int, int], Tensor] = {}
     for pos in tqdm(positions, desc="detect", disable=not progress, leave=False):
+        t0 = time.perf_counter()
         sample = dataset[int(pos)]
         present_all = (tuple(bool(p) for p in present_fn(int(pos), sample))
                        if present_fn is not None else (True,) * len(dataset.modalities))
         available = dict(zip(dataset.modalities, present_all, strict=True))
         if sample.size not in windows:
-            # One tensor per image size: the experts' heads then reuse their distinct-RoI
-            # bookkeeping for it (`FastRCNNHead` memoises on the tensor) across frames.
+            # One tensor per image size: the pipeline keeps its window tables for it.
             windows[sample.size] = proposals(sample.size).to(device)
-        regions = [windows[sample.size]]
-        outputs = {
-            mod: e(sample.images[dataset.modalities.index(mod)][None].to(device), regions)
-            for mod, e in pool.items()
-        }
-
-        def record(name: str, mods: tuple[str, ...], boxes, scores, det_w, frame_w,
-                   sample: MultiModalSample = sample, available: dict = available) -> None:
+        t1 = time.perf_counter()
+        # A missing sensor's expert does not run: its output would never be read.
+        fmaps = {mod: e.backbone(sample.images[dataset.modalities.index(mod)][None]
+                                 .to(device))
+                 for mod, e in pool.items() if available[mod]}
+        if timings is not None:
+            t2 = time.perf_counter()
+            timings["decode"] = timings.get("decode", 0.0) + t1 - t0
+            timings["backbones"] = timings.get("backbones", 0.0) + t2 - t1
+        frame = pipeline(fmaps, windows[sample.size], sample.size, available, timings)
+        for key, out in frame.items():
+            name = key if key in fused else f"expert:{key}"
+            mods = results[name].modalities
+            if out.skipped is not None:
+                # Counted as a frame without detections, so AP stays over the same frames.
+                results[name].skipped += 1
+                results[name].skip_reason = out.skipped
             results[name].frames.append(FrameRecord(
                 image_id=sample.image_id, sequence=sample.sequence,
                 frame_index=sample.frame_index, condition=sample.condition,
                 present=tuple(available[m] for m in mods),
-                result=_image_result(sample, boxes, scores),
-                det_weights=det_w.cpu().numpy(), frame_weights=frame_w.cpu().numpy()))
-
-        empty = (torch.zeros((0, 4)), torch.zeros(0))
-        for mod, e in (experts or {}).items():
-            name = f"expert:{mod}"
-            if not available[mod]:
-                # A detector without its sensor sees nothing: no detections, people still count.
-                results[name].skipped += 1
-                results[name].skip_reason = f"the {mod} sensor is missing"
-                record(name, (mod,), *empty, torch.zeros((0, 0)), torch.zeros(0))
-                continue
-            out = outputs[mod]
-            det = postprocess_detections(e.person_boxes(out.box_deltas, regions),
-                                         out.class_probs[:, PERSON], sample.size,
-                                         score_threshold)
-            record(name, (mod,), det.boxes, det.scores, torch.zeros((len(det), 0)),
-                   torch.zeros(0))
-        pruned: dict[tuple, tuple[list, list]] = {}
-        for name, fd in fused.items():
-            m = fd.num_experts
-            present = torch.tensor([available[k] for k in fd.modalities], device=device)
-            outs, regs = [outputs[k] for k in fd.modalities], regions
-            if fd.method != "late" and present.any():
-                # Exact pruning: a convex combination of the present experts' probabilities
-                # cannot exceed their maximum, so regions where every present expert is at or
-                # below the score threshold cannot become detections. Skips most of the
-                # gate's work (it reads ~36k regions' features per frame otherwise).
-                best = torch.stack([o.class_probs[:, PERSON] for o, p in
-                                    zip(outs, present, strict=True) if p]).amax(0)
-                keep = best > score_threshold
-                if not bool(keep.any()):
-                    record(name, fd.modalities, *empty, torch.zeros((0, m)),
-                           torch.full((m,), float("nan")))
-                    continue
-                # Methods over the same experts and sensors prune the same regions.
-                key = (fd.modalities, tuple(bool(p) for p in present))
-                if key not in pruned:
-                    pruned[key] = ([o.select(keep) for o in outs], [regions[0][keep]])
-                outs, regs = pruned[key]
-            try:
-                out = fd.fuse(outs, regs, present)
-            except MissingSensorError as exc:
-                # Counted as a frame without detections, so AP stays over the same frames.
-                results[name].skipped += 1
-                results[name].skip_reason = str(exc)
-                record(name, fd.modalities, *empty, torch.zeros((0, m)),
-                       torch.full((m,), float("nan")))
-                continue
-            d = detections_from_output(out, sample.size, [sample.size], score_threshold)[0]
-            record(name, fd.modalities, d.boxes, d.scores, d.weights, d.frame_weights)
+                result=_image_result(sample, out.boxes, out.scores),
+                det_weights=out.weights.cpu().numpy(),
+                frame_weights=out.frame_weights.cpu().numpy()))
     return results
