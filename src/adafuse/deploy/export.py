@@ -37,7 +37,7 @@ from torchvision.ops import roi_align, roi_pool
 from adafuse.core.errors import AdafuseError
 from adafuse.data.modalities import PIXEL_MEANS_BGR, get_modality
 from adafuse.deploy.zoo import ShippedModel
-from adafuse.fusion import BOX_RULES, fused_boxes, person_log_odds
+from adafuse.fusion import build_rule, fuse_regions, run_fusion_head
 from adafuse.models.fast_rcnn import ALIGN_SAMPLING_RATIO
 from adafuse.ops.sampling import PERSON
 
@@ -62,6 +62,7 @@ class ExportableDetector(nn.Module):
         self.experts = nn.ModuleList(model.experts)
         self.method = model.method
         self.fusion_head = model.fusion_head
+        self.rule = build_rule(model.method, model.fusion_head) if model.is_fused else None
         self.box_source = model.box_source
         self.eval()
 
@@ -106,32 +107,18 @@ class ExportableDetector(nn.Module):
         probs = torch.stack([o[1] for o in outs], dim=1)            # (R, M, 2)
         expert_boxes = torch.stack([o[2] for o in outs], dim=1)     # (R, M, 4)
         mask = present.view(1, m).expand(probs.shape[0], m)
-        features = [o[0] * present[k].to(o[0].dtype) for k, o in enumerate(outs)]
-        if self.method in ("mode", "switching"):
-            extra = {}
-            if self.fusion_head.frame_context:
-                extra["context"] = [o[3].expand(probs.shape[0], -1) * present[k].to(o[3].dtype)
-                                    for k, o in enumerate(outs)]
-            if self.fusion_head.expert_scores:
-                extra["scores"] = person_log_odds(probs) * mask.to(probs.dtype)
-            logits = self.fusion_head(features, **extra)
-            weights = torch.softmax(logits.masked_fill(~mask, float("-inf")), dim=1)
-            if self.method == "switching":
-                choice = weights.argmax(dim=1, keepdim=True)
-                weights = (torch.arange(m, device=choice.device).view(1, m) == choice).to(
-                    probs.dtype)
-            fused = torch.einsum("rm,rmc->rc", weights, probs)
-        elif self.method == "average":
-            weights = mask.to(probs.dtype) / mask.sum(dim=1, keepdim=True).to(probs.dtype)
-            fused = torch.einsum("rm,rmc->rc", weights, probs)
-        else:  # late fusion: its classifier reads every expert (no missing sensor)
-            fused = torch.softmax(self.fusion_head(features), dim=1)
-            weights = torch.full_like(probs[:, :, 0], 1.0 / m)
-        if self.box_source in BOX_RULES:
-            boxes = fused_boxes(weights, probs[:, :, PERSON], expert_boxes, self.box_source)
-        else:
-            boxes = expert_boxes[:, self.modalities.index(self.box_source)]
-        return fused[:, PERSON], boxes, weights, probs[:, :, PERSON]
+        head_output = None
+        if self.fusion_head is not None:
+            context = ([o[3].expand(probs.shape[0], -1) for o in outs]
+                       if getattr(self.fusion_head, "frame_context", False) else None)
+            head_output = run_fusion_head(self.fusion_head, [o[0] for o in outs], mask, probs,
+                                          context)
+        # The rule's own arithmetic (adafuse.fusion.rules), without the checks on tensor
+        # values that a traced graph cannot make (the sidecar says what needs every sensor).
+        fused = fuse_regions(self.rule, probs, mask, head_output, expert_boxes,
+                             box_source=self.box_source, modalities=self.modalities,
+                             check=False)
+        return fused.probs[:, PERSON], fused.boxes, fused.weights, probs[:, :, PERSON]
 
 
 def example_inputs(model: ShippedModel, height: int = 480, width: int = 640,

@@ -10,7 +10,7 @@ work in proportion to the windows that can be detected:
    logits of every window from the same table (`LateFusionTable`: no pooled maps, no
    concatenation). The candidates are the windows that some present expert, or late fusion,
    scores above the threshold (less `PREFILTER_MARGIN`, far above float rounding);
-2. exact outputs on the candidates only: pooled maps (`AlignWindowTable.pool_windows`), each
+2. exact outputs on the candidates only: pooled maps (torchvision's ``roi_align``), each
    expert's head modules, boxes;
 3. per method: the exact pruning of the evaluation (a rule bounded by its experts, such as
    MoDE, cannot score a region above the threshold that no present expert scores above it),
@@ -200,8 +200,7 @@ class RegionPipeline:
             if m in full:
                 outputs[m] = full[m] if self._score_all else full[m].select(keep)
             else:
-                outputs[m] = self._score_windows(m, feature_maps[m], windows, rows, regions,
-                                                 clock)
+                outputs[m] = self._score_windows(m, feature_maps[m], windows, regions, clock)
         clock.lap("heads")
         # 3. Every method.
         results: dict[str, FrameOutput] = {}
@@ -222,16 +221,16 @@ class RegionPipeline:
             results[name] = self._fuse(d, outputs, regions, image_size, present, heads, clock)
         return results
 
-    def _score_windows(self, m: str, fmap: Tensor, windows: Tensor, rows: Tensor,
-                       regions: Tensor, clock: _Clock) -> ExpertOutput:
-        """Expert m's outputs on the windows ``rows`` (`regions`), pooled through the table."""
+    def _score_windows(self, m: str, fmap: Tensor, windows: Tensor, regions: Tensor,
+                       clock: _Clock) -> ExpertOutput:
+        """Expert m's outputs on the candidate windows ``regions``: torchvision's RoI Align
+        of those few windows (faster than the table's per-window products for the hundreds
+        a frame has), then the head's own layers."""
         e = self.experts[m]
-        head = e.head
         if self._score_all:
             return e.score_feature_map(fmap, [windows])
-        table = self._table(windows, fmap.shape[-2:], e)
-        fm = fmap[0] if fmap.dtype == torch.float64 else fmap[0].float()
-        maps = table.pool_windows(fm, rows).to(fmap.dtype)
+        head = e.head
+        maps = head.pool(fmap, [regions])
         clock.lap("pooling")
         features = head.conv(maps)
         hidden = head.fc(features)
@@ -239,7 +238,7 @@ class RegionPipeline:
         return ExpertOutput(distinct_features=features, class_logits=logits,
                             class_probs=torch.softmax(logits, dim=1),
                             box_deltas=head.bbox_pred(hidden),
-                            regions_per_image=(int(rows.shape[0]),),
+                            regions_per_image=(int(regions.shape[0]),),
                             frame_features=fmap.mean(dim=(2, 3)))
 
     def _fuse(self, d: FusedDetector, outputs: Mapping[str, ExpertOutput], regions: Tensor,

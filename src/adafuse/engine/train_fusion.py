@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 import platform
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +54,7 @@ from adafuse.engine.experts_io import (
 )
 from adafuse.engine.fused_eval import MethodResults, detect_all
 from adafuse.engine.metrics import evaluate_by_condition
+from adafuse.engine.stage2_cache import CachedBatch, ExpertMapCache, collate_cached
 from adafuse.engine.train_expert import dataset_conditions
 from adafuse.engine.trainer import (
     CHECKPOINT_NAME,
@@ -63,7 +64,13 @@ from adafuse.engine.trainer import (
     check_ranks_agree,
     restore_checkpoint,
 )
-from adafuse.fusion import GATE_INPUTS, gate_weights, mixture_nll, person_log_odds
+from adafuse.fusion import (
+    GATE_INPUTS,
+    LateFusionRule,
+    gate_weights,
+    mixture_nll,
+    run_fusion_head,
+)
 from adafuse.ops import RegionSampler, SlidingWindowProposals
 
 __all__ = ["LOG_FIELDS", "OPTIMIZERS", "TRAIN_SPLITS", "TrainFusionConfig", "TrainFusionResult",
@@ -108,6 +115,10 @@ class TrainFusionConfig:
     # "regions+frame", each expert's frame context too (CifarNet experts).
     gate_input: str = "regions"
     box_source: str = "gated"
+    # Run the frozen experts' backbones once per training frame and train from their cached
+    # maps (adafuse.engine.stage2_cache; stage-2 dropout then acts on the backbones' output
+    # only), or every step as the paper's release does (False).
+    expert_cache: bool = True
     seed: int = 0
     device: str = "auto"
     images_per_batch: int = 2
@@ -217,21 +228,28 @@ class _Step:
 def fusion_training_step(
     detector: FusedDetector,
     head: nn.Module,
-    batch: MultiModalBatch,
+    batch: MultiModalBatch | CachedBatch,
     proposals: SlidingWindowProposals,
     sampler: RegionSampler,
     generator: torch.Generator,
     device: torch.device,
     sensor_dropout: float = 0.0,
+    relu_dropout: float = 0.0,
 ) -> _Step:
     """One stage-2 forward (no backward). ``head`` is ``detector.fusion_head``, possibly
     DDP-wrapped. The experts run without gradients, in whatever mode they are in (train mode
-    = stage-2 dropout)."""
+    = stage-2 dropout). A `CachedBatch` holds the backbones' output maps already: stage-2
+    dropout (``relu_dropout``) is applied to them here (`adafuse.engine.stage2_cache`)."""
     experts = list(detector.experts)
     m = len(experts)
     with torch.no_grad():
-        fmaps = [e.backbone(x.to(device, non_blocking=True))
-                 for e, x in zip(experts, batch.images, strict=True)]
+        if isinstance(batch, CachedBatch):
+            fmaps = [nn.functional.dropout(f.to(device, non_blocking=True), relu_dropout,
+                                           training=detector.training)
+                     for f in batch.feature_maps]
+        else:
+            fmaps = [e.backbone(x.to(device, non_blocking=True))
+                     for e, x in zip(experts, batch.images, strict=True)]
         regions, labels, masks = [], [], []
         for i, (boxes, ignore, size) in enumerate(
             zip(batch.boxes, batch.ignore, batch.sizes, strict=True)
@@ -252,25 +270,21 @@ def fusion_training_step(
         outs = [e.score_feature_map(f, regions) for e, f in zip(experts, fmaps, strict=True)]
     y = torch.cat(labels).to(device)
     mask = torch.cat(masks).to(device)
-    # A missing sensor's features are zeros (what the gate sees at test time too).
-    features = [o.features * mask[:, k].to(o.features.dtype).view(-1, 1, 1, 1)
-                for k, o in enumerate(outs)]
-    if detector.method == "late":
-        loss = nn.functional.cross_entropy(head(features), y)
-        mean_w = None
-    else:
-        probs = torch.stack([o.class_probs for o in outs], dim=1)
-        extra = {}
-        if detector.fusion_head.frame_context:
-            extra["context"] = frame_context(outs, outs[0].region_image(), mask)
-        if detector.fusion_head.expert_scores:
-            extra["scores"] = person_log_odds(probs) * mask.to(probs.dtype)
-        logits = head(features, **extra)
-        w = gate_weights(logits, mask)
-        loss = mixture_nll(w, probs, y)
-        mean_w = w.detach().mean(dim=0)
-    return _Step(loss=loss, num_foreground=int((y > 0).sum()), num_regions=int(y.numel()),
-                 mean_weights=mean_w)
+    probs = torch.stack([o.class_probs for o in outs], dim=1)
+    context = (frame_context(outs, outs[0].region_image())
+               if getattr(detector.fusion_head, "frame_context", False) else None)
+    # The head as the fused detector runs it (a missing sensor's maps are zeros, as at test
+    # time), called through ``head`` so that a DDP wrapper sees the call.
+    output = run_fusion_head(head, [o.features for o in outs], mask, probs, context)
+    if isinstance(detector.rule, LateFusionRule):
+        return _Step(loss=nn.functional.cross_entropy(output, y),
+                     num_foreground=int((y > 0).sum()), num_regions=int(y.numel()),
+                     mean_weights=None)
+    # Every gated rule (MoDE, and switching, which uses the same gate hard at test time)
+    # trains the gate with the mixture likelihood.
+    w = gate_weights(output, mask)
+    return _Step(loss=mixture_nll(w, probs, y), num_foreground=int((y > 0).sum()),
+                 num_regions=int(y.numel()), mean_weights=w.detach().mean(dim=0))
 
 
 @dataclass
@@ -427,6 +441,12 @@ def _train_head(cfg: TrainFusionConfig, detector: FusedDetector,
     sampler = RegionSampler(regions_per_image=cfg.regions_per_image, fg_fraction=cfg.fg_fraction,
                             hard_negative_fraction=cfg.hard_negative_fraction,
                             hard_negative_pool=cfg.hard_negative_pool)
+    loop_cfg, collate = cfg, collate_multimodal
+    if cfg.expert_cache:
+        train_ds = ExpertMapCache(dataset=train_ds, experts=list(detector.experts),
+                                  device=device, progress=cfg.progress and rank == 0)
+        # The maps are in this process's memory: no loader workers to copy them to.
+        loop_cfg, collate = replace(cfg, workers=0), collate_cached
     for e in detector.experts:
         e.set_dropout(relu_p=cfg.relu_dropout, fc_p=cfg.fc_dropout)
     gate_window: list[Tensor] = []  # (M,) mean gate weights of the steps since the last row
@@ -435,7 +455,7 @@ def _train_head(cfg: TrainFusionConfig, detector: FusedDetector,
                   generator: torch.Generator) -> StepOutput:
         detector.train()  # the experts' stage-2 dropout is on in train mode only
         out = fusion_training_step(detector, net, batch, proposals, sampler, generator, device,
-                                   cfg.sensor_dropout)
+                                   cfg.sensor_dropout, cfg.relu_dropout)
         if out.mean_weights is not None:
             gate_window.append(out.mean_weights.cpu())
         return StepOutput(loss=out.loss,
@@ -455,8 +475,8 @@ def _train_head(cfg: TrainFusionConfig, detector: FusedDetector,
                          max_images=cfg.max_eval_images)[cfg.method]
         return evaluate_by_condition(res.image_results(), 0.6)["all"].ap
 
-    trainer = Trainer(config=cfg, model=detector.fusion_head, optimizer=optimizer,
-                      scheduler=scheduler, train_set=train_ds, collate_fn=collate_multimodal,
+    trainer = Trainer(config=loop_cfg, model=detector.fusion_head, optimizer=optimizer,
+                      scheduler=scheduler, train_set=train_ds, collate_fn=collate,
                       step_fn=step_loss, evaluate=validation_ap, log_fields=LOG_FIELDS,
                       run_config=resolved, device=device, rank=rank, world=world,
                       name=f"train {cfg.method}/{'+'.join(detector.modalities)}",

@@ -104,8 +104,10 @@ class SwitchingRule(FusionRule):
     name = "switching"
 
     def combine(self, probs: Tensor, present: Tensor, head_output: Tensor | None) -> Fusion:
-        soft = gate_weights(head_output, present)
-        weights = nn.functional.one_hot(soft.argmax(dim=1), probs.shape[1]).to(probs.dtype)
+        choice = gate_weights(head_output, present).argmax(dim=1, keepdim=True)
+        # one-hot by comparison: the same numbers as one_hot, and it traces to ONNX.
+        experts = torch.arange(probs.shape[1], device=probs.device).view(1, -1)
+        weights = (experts == choice).to(probs.dtype)
         return Fusion(probs=mixture_probs(weights, probs), weights=weights)
 
 
@@ -151,7 +153,8 @@ def run_fusion_head(head: nn.Module, features: Sequence[Tensor], present: Tensor
     """A gate's or late-fusion head's output on region maps.
 
     Args:
-        head: the gate (`adafuse.fusion.gating`) or `LateFusionHead`.
+        head: the gate (`adafuse.fusion.gating`) or `LateFusionHead` (or either wrapped by
+            DistributedDataParallel).
         features: M tensors (N, C, P, P), each expert's maps of the N rows.
         present: (N, M) bool; a missing expert's maps (and context, and score) are zeros, as
             in stage-2 sensor dropout.
@@ -164,11 +167,12 @@ def run_fusion_head(head: nn.Module, features: Sequence[Tensor], present: Tensor
     mask = present.to(features[0].dtype)
     maps = [f * mask[:, k].view(-1, 1, 1, 1) for k, f in enumerate(features)]
     extra = {}
-    if getattr(head, "frame_context", False):
+    inner = getattr(head, "module", head)  # what it reads, also through a DDP wrapper
+    if getattr(inner, "frame_context", False):
         if context is None:
             raise ValueError("the gate reads the experts' frame context; pass context")
         extra["context"] = [c * mask[:, k].view(-1, 1) for k, c in enumerate(context)]
-    if getattr(head, "expert_scores", False):
+    if getattr(inner, "expert_scores", False):
         if probs is None:
             raise ValueError("the gate reads the experts' scores; pass probs")
         extra["scores"] = person_log_odds(probs) * mask

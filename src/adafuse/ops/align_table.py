@@ -82,6 +82,7 @@ class AlignWindowTable:
     group_sizes: list[int]
     pool_size: int
     feature_size: tuple[int, int]
+    _window_cols: Tensor | None = None
 
     @classmethod
     def build(cls, *, boxes: Tensor, feature_size: tuple[int, int], pool_size: int,
@@ -108,6 +109,7 @@ class AlignWindowTable:
     def to(self, device: torch.device) -> AlignWindowTable:
         for name in ("rows", "cols", "y_index", "x_index", "order", "rows_of_windows"):
             setattr(self, name, getattr(self, name).to(device))
+        self._window_cols = None
         return self
 
     def pool(self, feature_map: Tensor) -> Tensor:
@@ -129,27 +131,6 @@ class AlignWindowTable:
                 start += k
         return out.reshape(-1, c, p, p)
 
-    def pool_windows(self, feature_map: Tensor, windows: Tensor) -> Tensor:
-        """(n, C, P, P) RoI Align maps of the windows ``windows`` ((n,) int64 indices into
-        the table's boxes), in that order: `pool` for a few windows of many (the
-        evaluation's candidates), with the row products only for their y intervals."""
-        c, (h, w), p = feature_map.shape[0], self.feature_size, self.pool_size
-        if tuple(feature_map.shape[1:]) != (h, w):
-            raise ValueError(f"a table for {h}x{w} maps got a {tuple(feature_map.shape)} map")
-        n = int(windows.shape[0])
-        out = torch.empty((n, c * p, p), dtype=feature_map.dtype, device=feature_map.device)
-        if n == 0:
-            return out.reshape(0, c, p, p)
-        ys, group = torch.unique(self.y_index[windows], return_inverse=True)
-        order = torch.argsort(group, stable=True)
-        per_row = torch.einsum("yih,chw->yciw", self.rows[ys], feature_map).reshape(-1, c * p, w)
-        cols = self.cols[self.x_index[windows[order]]]  # (n, W', P), grouped by y interval
-        start = 0
-        for y, k in enumerate(torch.bincount(group, minlength=len(ys)).tolist()):
-            out[order[start:start + k]] = torch.matmul(per_row[y], cols[start:start + k])
-            start += k
-        return out.reshape(n, c, p, p)
-
     def sum_over_bins_channels(self, bin_maps: Tensor) -> Tensor:
         """(R, K): for every window r and channel k, the sum over bins (i, j) of window r's
         RoI Align of ``bin_maps[k, i * P + j]``, ``bin_maps`` (K, P*P, H', W'), in window
@@ -161,15 +142,23 @@ class AlignWindowTable:
         # [(i, y), (k, j, x)] = S[k, i * P + j, y, x]
         stacked = bin_maps.reshape(k, p, p, h, w).permute(1, 3, 0, 2, 4).reshape(p * h, -1)
         per_row = (self.rows.reshape(len(self.rows), p * h) @ stacked).reshape(-1, k, p * w)
-        cols = self.cols.permute(0, 2, 1).reshape(len(self.cols), p * w)  # [x interval, (j, x)]
+        cols = self.window_cols()
         out = torch.empty((len(self.order), k), dtype=bin_maps.dtype, device=bin_maps.device)
         start = 0
         for y, n in enumerate(self.group_sizes):
             if n:
-                windows = self.order[start:start + n]
-                out[windows] = cols[self.x_index[windows]] @ per_row[y].t()
+                out[start:start + n] = cols[start:start + n] @ per_row[y].t()
                 start += n
-        return out
+        return out[self.rows_of_windows]
+
+    def window_cols(self) -> Tensor:
+        """(R, P*W') every window's column weights [(j, x)], in `order` (built on first use
+        and kept: ~23 MB for the 24k windows of a 320x240 frame at stride 8)."""
+        if self._window_cols is None:
+            p, w = self.pool_size, self.feature_size[1]
+            cols = self.cols.permute(0, 2, 1).reshape(len(self.cols), p * w)
+            self._window_cols = cols[self.x_index[self.order]].contiguous()
+        return self._window_cols
 
     def sum_over_bins(self, bin_maps: Tensor) -> Tensor:
         """(R,) sum over bins (i, j) of window r's RoI Align of ``bin_maps[i * P + j]``,

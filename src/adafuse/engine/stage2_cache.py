@@ -1,0 +1,118 @@
+"""Stage 2 from cached expert maps: the frozen experts' backbones run once per training frame.
+
+Stage 2 trains only the gate (or late fusion's head); the experts never change, yet running
+their backbones on every step's frames (and decoding those frames) is most of a step's cost.
+`ExpertMapCache` computes each training frame's backbone output maps once, in memory, and
+serves them with the frame's boxes as a dataset; `collate_cached` batches them for
+`adafuse.engine.train_fusion.fusion_training_step`, which then runs only the region sampler,
+the experts' heads on the sampled regions and the fusion head.
+
+What changes against running the backbones every step: stage 2's dropout of the experts
+(``relu_dropout`` after every ReLU, as augmentation for the gate) is applied to the cached
+output maps, i.e. after the backbones' last ReLU, and not inside their earlier layers. With
+``relu_dropout`` 0 both give the same steps (tests/test_stage2_cache.py). The head's own
+dropout (``fc_dropout``) is unchanged. A dataset has one frame size; frames of other sizes in
+one batch would be zero padded after the backbone instead of before it.
+
+Memory: (C, H', W') floats per expert and frame: 64 x 30 x 40 for CifarNet-BN at 320x240,
+0.3 MB, so about 120 MB for the 192 val frames of InOutDoor-Sim's default preset and two
+experts.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+from torch.utils.data import Dataset
+from tqdm.auto import tqdm
+
+from adafuse.models.expert import FastRCNNExpert
+
+__all__ = ["CachedBatch", "CachedFrame", "ExpertMapCache", "collate_cached"]
+
+
+@dataclass
+class CachedFrame:
+    """One training frame: each expert's backbone map (C, H', W') and the frame's ground truth
+    (boxes (N, 4) input pixels, ignore (N,) bool, size (H, W)) and image id."""
+
+    feature_maps: tuple[Tensor, ...]
+    boxes: Tensor
+    ignore: Tensor
+    size: tuple[int, int]
+    image_id: int
+
+
+@dataclass
+class CachedBatch:
+    """`CachedFrame`s stacked: ``feature_maps`` M tensors (B, C, H', W'), one per expert
+    (zero padded to the batch's largest map), and per frame boxes, ignore, size and image id,
+    as in `adafuse.data.multimodal.MultiModalBatch`."""
+
+    feature_maps: tuple[Tensor, ...]
+    boxes: list[Tensor]
+    ignore: list[Tensor]
+    sizes: list[tuple[int, int]]
+    image_ids: list[int]
+
+
+class ExpertMapCache(Dataset):
+    """The experts' backbone maps of every frame of ``dataset``, computed once (eval mode: no
+    dropout, batch norm frozen).
+
+    Args:
+        dataset: frames with one image per expert (`MultiModalDataset` or a concatenation).
+        experts: the M frozen experts, in the images' order.
+        device: where the backbones run; the maps are kept on the CPU.
+        progress: a progress bar over the frames.
+    """
+
+    def __init__(self, *, dataset: Dataset, experts: Sequence[FastRCNNExpert],
+                 device: torch.device, progress: bool = False) -> None:
+        self.frames: list[CachedFrame] = []
+        modes = [e.training for e in experts]
+        for e in experts:
+            e.eval()
+        try:
+            with torch.no_grad():
+                for i in tqdm(range(len(dataset)), desc="stage 2: expert maps",
+                              disable=not progress, leave=False):
+                    s = dataset[i]
+                    maps = tuple(e.backbone(x[None].to(device))[0].cpu()
+                                 for e, x in zip(experts, s.images, strict=True))
+                    self.frames.append(CachedFrame(feature_maps=maps, boxes=s.boxes,
+                                                   ignore=s.ignore, size=tuple(s.size),
+                                                   image_id=s.image_id))
+        finally:
+            for e, mode in zip(experts, modes, strict=True):
+                e.train(mode)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, index: int) -> CachedFrame:
+        return self.frames[index]
+
+    @property
+    def nbytes(self) -> int:
+        return sum(f.element_size() * f.numel() for fr in self.frames for f in fr.feature_maps)
+
+
+def collate_cached(frames: Sequence[CachedFrame]) -> CachedBatch:
+    """Stack cached frames per expert (zero padding at the bottom and right)."""
+    if not frames:
+        raise ValueError("cannot collate an empty list of frames")
+    maps = []
+    for k in range(len(frames[0].feature_maps)):
+        c, h, w = (max(f.feature_maps[k].shape[d] for f in frames) for d in range(3))
+        stacked = frames[0].feature_maps[k].new_zeros((len(frames), c, h, w))
+        for i, f in enumerate(frames):
+            x = f.feature_maps[k]
+            stacked[i, :, :x.shape[1], :x.shape[2]] = x
+        maps.append(stacked)
+    return CachedBatch(feature_maps=tuple(maps), boxes=[f.boxes for f in frames],
+                       ignore=[f.ignore for f in frames], sizes=[f.size for f in frames],
+                       image_ids=[f.image_id for f in frames])
