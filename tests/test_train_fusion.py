@@ -284,3 +284,38 @@ def test_frozen_experts_keep_their_batch_norm_statistics_in_train_mode():
     for k in before:
         if k.startswith("experts."):
             assert torch.equal(before[k], after[k]), k
+
+
+@pytest.mark.parametrize("method", ["mode", "late"])
+def test_cached_stage_2_equals_running_the_experts_every_step(experts, tmp_path, method):
+    # Without dropout inside the backbones the cached maps are what the backbones give on
+    # every step, so both ways train the same head (up to float rounding: the cache runs
+    # the backbones one frame at a time, training two at a time).
+    data, runs = experts
+    heads, losses = {}, {}
+    for cache in (True, False):
+        out = tmp_path / f"{method}-{cache}"
+        res = train_fusion(_cfg(data, runs, out, method=method, relu_dropout=0.0,
+                                expert_cache=cache))
+        heads[cache] = load_weights(out / "model.safetensors")[0]
+        losses[cache] = [loss for _, loss in res.loss_history]
+        assert json.loads((out / "config.json").read_text())["expert_cache"] is cache
+    assert len(losses[True]) == 2
+    np.testing.assert_allclose(losses[True], losses[False], rtol=1e-5)
+    for k in heads[True]:
+        torch.testing.assert_close(heads[True][k], heads[False][k], rtol=1e-4, atol=1e-6)
+
+
+def test_a_run_folder_of_the_previous_version_evaluates_to_the_same_numbers(experts, tmp_path):
+    # Run folders written before the expert cache existed have no ``expert_cache`` key.
+    data, runs = experts
+    train_fusion(_cfg(data, runs, tmp_path / "mode"))
+    before, _ = evaluate_runs([runs["rgb"], runs["depth"], tmp_path / "mode"], data=data,
+                              split="test", device="cpu", progress=False)
+    config = tmp_path / "mode" / "config.json"
+    saved = json.loads(config.read_text())
+    del saved["expert_cache"]
+    config.write_text(json.dumps(saved))
+    after, _ = evaluate_runs([runs["rgb"], runs["depth"], tmp_path / "mode"], data=data,
+                             split="test", device="cpu", progress=False)
+    assert after["methods"] == before["methods"]

@@ -164,33 +164,9 @@ class RegionPipeline:
         """
         clock = _Clock(timings)
         thr = self.score_threshold
-        used = [m for m in self.experts if present.get(m, False) and (
-            m in self.singles or any(m in d.modalities for d in self.detectors.values()))]
-        missing = [m for m in used if m not in feature_maps]
-        if missing:
-            raise ValueError(f"no feature map for the present modalities {missing}")
-        # 1. Candidates (all windows where a method has no exact bound).
+        used = self._used(feature_maps, present)
+        keep, full = self._candidates(feature_maps, windows, present, used, clock)
         n = int(windows.shape[0])
-        floor = probability_logit(thr) - PREFILTER_MARGIN
-        keep = torch.zeros(n, dtype=torch.bool, device=windows.device)
-        full: dict[str, ExpertOutput] = {}
-        tabled = [m for m in used if m in self._prefilters]
-        for m in tabled:
-            table = self._table(windows, feature_maps[m].shape[-2:], self.experts[m])
-            keep |= self._prefilters[m].logits(feature_maps[m], table) > floor
-        for name, late in self._late_tables.items():
-            mods = self.detectors[name].modalities
-            if all(present.get(m, False) for m in mods):
-                table = self._table(windows, feature_maps[mods[0]].shape[-2:],
-                                    self.experts[mods[0]])
-                logits = late.logits([feature_maps[m] for m in mods], table)
-                keep |= (logits[:, PERSON] - logits[:, 1 - PERSON]) > floor
-        clock.lap("table")
-        for m in used:
-            if m not in self._prefilters:
-                full[m] = self.experts[m].score_feature_map(feature_maps[m], [windows])
-                keep |= full[m].class_probs[:, PERSON] > thr
-        clock.lap("heads")
         rows = (torch.arange(n, device=windows.device) if self._score_all
                 else torch.nonzero(keep).squeeze(1))
         # 2. Exact outputs on the candidates.
@@ -221,15 +197,63 @@ class RegionPipeline:
             results[name] = self._fuse(d, outputs, regions, image_size, present, heads, clock)
         return results
 
+    def _used(self, feature_maps: Mapping[str, Tensor], present: Mapping[str, bool]
+              ) -> list[str]:
+        """The present modalities some method reads (each must have its feature map)."""
+        used = [m for m in self.experts if present.get(m, False) and (
+            m in self.singles or any(m in d.modalities for d in self.detectors.values()))]
+        missing = [m for m in used if m not in feature_maps]
+        if missing:
+            raise ValueError(f"no feature map for the present modalities {missing}")
+        return used
+
+    @torch.no_grad()
+    def candidate_mask(self, feature_maps: Mapping[str, Tensor], windows: Tensor,
+                       present: Mapping[str, bool]) -> Tensor:
+        """(R,) bool: the windows the pipeline scores exactly (step 1); no method can detect
+        a window outside them. All windows on the reference path."""
+        used = self._used(feature_maps, present)
+        keep, _ = self._candidates(feature_maps, windows, present, used, _Clock(None))
+        return torch.ones_like(keep) if self._score_all else keep
+
+    def _candidates(self, feature_maps: Mapping[str, Tensor], windows: Tensor,
+                    present: Mapping[str, bool], used: Sequence[str], clock: _Clock
+                    ) -> tuple[Tensor, dict[str, ExpertOutput]]:
+        """The candidate mask (R,) and the outputs on every window of the experts without a
+        table, which score every window to find theirs."""
+        floor = probability_logit(self.score_threshold) - PREFILTER_MARGIN
+        keep = torch.zeros(int(windows.shape[0]), dtype=torch.bool, device=windows.device)
+        for m in used:
+            if m in self._prefilters:
+                table = self._table(windows, feature_maps[m].shape[-2:], self.experts[m])
+                keep |= self._prefilters[m].logits(feature_maps[m], table) > floor
+        for name, late in self._late_tables.items():
+            mods = self.detectors[name].modalities
+            if all(present.get(m, False) for m in mods):
+                table = self._table(windows, feature_maps[mods[0]].shape[-2:],
+                                    self.experts[mods[0]])
+                logits = late.logits([feature_maps[m] for m in mods], table)
+                keep |= (logits[:, PERSON] - logits[:, 1 - PERSON]) > floor
+        clock.lap("table")
+        full: dict[str, ExpertOutput] = {}
+        for m in used:
+            if m not in self._prefilters:
+                full[m] = self.experts[m].score_feature_map(feature_maps[m], [windows])
+                keep |= full[m].class_probs[:, PERSON] > self.score_threshold
+        clock.lap("heads")
+        return keep, full
+
     def _score_windows(self, m: str, fmap: Tensor, windows: Tensor, regions: Tensor,
                        clock: _Clock) -> ExpertOutput:
-        """Expert m's outputs on the candidate windows ``regions``: torchvision's RoI Align
-        of those few windows (faster than the table's per-window products for the hundreds
-        a frame has), then the head's own layers."""
+        """Expert m's outputs on the candidate windows ``regions``, as its head computes them
+        in eval mode: torchvision's RoI Align of those few windows, then the head's layers
+        (with more than ``DEDUP_MIN_REGIONS`` candidates the head's own separable path)."""
         e = self.experts[m]
-        if self._score_all:
-            return e.score_feature_map(fmap, [windows])
         head = e.head
+        if self._score_all or regions.shape[0] > head.DEDUP_MIN_REGIONS:
+            out = e.score_feature_map(fmap, [windows if self._score_all else regions])
+            clock.lap("pooling")
+            return out
         maps = head.pool(fmap, [regions])
         clock.lap("pooling")
         features = head.conv(maps)

@@ -68,7 +68,7 @@ def _bin_filters(weight: Tensor, channels: int, pool: int) -> Tensor:
     """A linear layer's (K, C*P*P) weight on flattened (C, P, P) maps as (K*P*P, C, 1, 1) 1x1
     filters, output k * P*P + bin."""
     k = weight.shape[0]
-    return (weight.detach().float().reshape(k, channels, pool * pool).permute(0, 2, 1)
+    return (weight.detach().reshape(k, channels, pool * pool).permute(0, 2, 1)
             .reshape(k * pool * pool, channels, 1, 1).contiguous())
 
 
@@ -147,7 +147,7 @@ class LateFusionTable:
         self.pool_size = p
         self.filters = [_bin_filters(first.weight[:, k * block:(k + 1) * block], c, p)
                         for k in range(m)]
-        self.bias = first.bias.detach().float()
+        self.bias = first.bias.detach()
         self.rest = nn.Sequential(*list(head.layers)[2:])
 
     @staticmethod
@@ -160,11 +160,17 @@ class LateFusionTable:
                 and not getattr(head, "expert_scores", False))
 
     def logits(self, feature_maps: Sequence[Tensor], table: AlignWindowTable) -> Tensor:
-        """(R, 2) logits of the table's windows from the M experts' (1, C, H', W') maps."""
+        """(R, 2) logits of the table's windows from the M experts' (1, C, H', W') maps, in
+        the maps' dtype (the table's must match: float32, or float64 for checks)."""
         p2 = self.pool_size * self.pool_size
         bins = None
         for f, w in zip(feature_maps, self.filters, strict=True):
-            s = F.conv2d(f.float(), w.to(f.device))[0]  # (hidden*P*P, H', W')
+            s = F.conv2d(f, w.to(f))[0]  # (hidden*P*P, H', W')
             bins = s if bins is None else bins + s
         hidden = table.sum_over_bins_channels(bins.reshape(self.hidden, p2, *bins.shape[-2:]))
-        return self.rest(hidden + self.bias.to(hidden.device))
+        hidden = hidden + self.bias.to(hidden)
+        # The head's own later layers, in the maps' dtype.
+        for layer in self.rest:
+            hidden = (nn.functional.linear(hidden, layer.weight.to(hidden), layer.bias.to(hidden))
+                      if isinstance(layer, nn.Linear) else layer(hidden))
+        return hidden

@@ -49,6 +49,7 @@ from adafuse.data.augment import TrainAugmentation
 from adafuse.data.flow import FlowSettings
 from adafuse.data.loader import Batch, DetectionDataset, collate_samples, load_dataset_index
 from adafuse.data.modalities import get_modality
+from adafuse.detector import RegionPipeline
 from adafuse.engine.checkpoint import load_matching_weights, save_weights, tensor_digest
 from adafuse.engine.common import run_distributed, write_json
 from adafuse.engine.metrics import (
@@ -330,15 +331,28 @@ def detect_dataset(
     # Evenly spaced frames when capped, so every part of the sequence is represented.
     indices = np.linspace(0, len(dataset) - 1, n).round().astype(int) if n else []
     results: list[ImageResult] = []
-    for i in tqdm(indices, desc="evaluate", disable=not progress, leave=False):
-        s = dataset[int(i)]
-        props = proposals(s.size).to(device)
-        det = model.detect(s.image[None].to(device), [props], image_sizes=[s.size])[0]
-        results.append(ImageResult(
-            det_boxes=det.boxes.cpu().numpy(), det_scores=det.scores.cpu().numpy(),
-            gt_boxes=s.boxes.numpy(), gt_ignore=s.ignore.numpy(), condition=s.condition,
-            gt_distances=s.distances.numpy(),
-        ))
+    # The evaluation's region path (`RegionPipeline`): candidates from the window table for
+    # RoI Align experts, every window otherwise.
+    pipeline = RegionPipeline(experts={"expert": model}, detectors={}, singles=("expert",))
+    windows: dict[tuple[int, int], Tensor] = {}
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            for i in tqdm(indices, desc="evaluate", disable=not progress, leave=False):
+                s = dataset[int(i)]
+                if s.size not in windows:
+                    windows[s.size] = proposals(s.size).to(device)
+                fmap = model.backbone(s.image[None].to(device))
+                det = pipeline({"expert": fmap}, windows[s.size], s.size,
+                               {"expert": True})["expert"]
+                results.append(ImageResult(
+                    det_boxes=det.boxes.cpu().numpy(), det_scores=det.scores.cpu().numpy(),
+                    gt_boxes=s.boxes.numpy(), gt_ignore=s.ignore.numpy(),
+                    condition=s.condition, gt_distances=s.distances.numpy(),
+                ))
+    finally:
+        model.train(was_training)
     return results
 
 
