@@ -40,10 +40,10 @@ from torch import Tensor, nn
 from torch.utils.data import ConcatDataset, DataLoader
 from tqdm import tqdm
 
-import adafuse.detector.fused as fused_module
 from adafuse.core.errors import AdafuseError
 from adafuse.data.loader import load_dataset_index
 from adafuse.data.multimodal import MultiModalDataset, collate_multimodal
+from adafuse.detector import FusedDetector
 from adafuse.engine.experts_io import load_expert_run, shared_proposals
 from adafuse.engine.fused_eval import detect_all
 from adafuse.engine.metrics import evaluate_by_condition
@@ -54,7 +54,7 @@ from adafuse.engine.train_fusion import (
     build_fusion_optimizer,
     flow_settings_for,
 )
-from adafuse.fusion import gate_weights, mixture_nll, person_log_odds
+from adafuse.fusion import Fusion, FusionRule, gate_weights, mixture_nll, person_log_odds
 from adafuse.ops import RegionSampler
 
 VARIANTS = ("frozen", "cls", "res", "logodds")
@@ -76,27 +76,23 @@ class ResidualClassifier(nn.Module):
         return self.linear(x) + self.mlp(x)
 
 
-def install_logodds_rule(bias: Tensor) -> None:
-    """Make `FusedDetector` (method "mode") fuse by summed log-odds for the evaluation: weights
-    a_i = softplus(xi) (0 for a missing sensor), F_person = sigmoid(sum_i a_i l_i + bias)."""
-    gated_boxes = fused_module.fused_boxes
+class LogOddsRule(FusionRule):
+    """The ``logodds`` variant as a fusion rule: weights a_i = softplus(xi) (0 for a missing
+    sensor), F_person = sigmoid(sum_i a_i l_i + bias); boxes averaged with a_i / sum_j a_j.
+    Not bounded by the experts (evidence adds up), so the evaluation scores every window."""
 
-    def weights(logits: Tensor, present: Tensor | None = None) -> Tensor:
-        a = nn.functional.softplus(logits)
-        return a if present is None else a * present.to(a.dtype).expand(a.shape)
+    name = "logodds"
+    bounded_by_experts = False
 
-    def probs(w: Tensor, expert_probs: Tensor) -> Tensor:
-        p = torch.sigmoid((w * person_log_odds(expert_probs)).sum(1) + bias)
-        return torch.stack([1 - p, p], dim=1)
+    def __init__(self, head: nn.Module, bias: Tensor) -> None:
+        super().__init__(head)
+        self.bias = bias
 
-    def boxes(w: Tensor, person_probs: Tensor, expert_boxes: Tensor, rule: str = "gated"
-              ) -> Tensor:
-        return gated_boxes(w / w.sum(1, keepdim=True).clamp_min(1e-12), person_probs,
-                           expert_boxes, rule)
-
-    fused_module.gate_weights = weights
-    fused_module.mixture_probs = probs
-    fused_module.fused_boxes = boxes
+    def combine(self, probs: Tensor, present: Tensor, head_output: Tensor | None) -> Fusion:
+        a = nn.functional.softplus(head_output) * present.to(probs.dtype)
+        p = torch.sigmoid((a * person_log_odds(probs)).sum(1) + self.bias)
+        return Fusion(probs=torch.stack([1 - p, p], dim=1),
+                      weights=a / a.sum(1, keepdim=True).clamp_min(1e-12))
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -222,7 +218,10 @@ def run(args: argparse.Namespace) -> dict:
 
     det.eval()
     if args.variant == "logodds":
-        install_logodds_rule(bias.detach())
+        # The same experts and gate, fused by the variant's own rule (no library code patched).
+        det = FusedDetector(experts=experts, modalities=mods, method="logodds",
+                            fusion_head=det.fusion_head,
+                            rule=LogOddsRule(det.fusion_head, bias.detach())).eval()
     test_set = MultiModalDataset(root=args.data, split="test", modalities=mods, scale=scale,
                                  flow=flow, annotations=index)
     results = detect_all(test_set, proposals, fused={"mode": det},

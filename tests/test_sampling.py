@@ -1,3 +1,4 @@
+import pytest
 import torch
 from torchvision.ops import box_iou
 
@@ -180,3 +181,21 @@ def test_no_score_fn_means_uniform_background():
     b = RegionSampler(regions_per_image=10, fg_fraction=0.0, add_gt_boxes=False)(
         windows, torch.zeros(0, 4), generator=torch.Generator().manual_seed(1))
     assert torch.equal(a.boxes, b.boxes)
+
+
+def test_precomputed_proposal_scores_pick_the_same_hard_negatives_as_a_score_function():
+    g = torch.Generator().manual_seed(0)
+    xy = torch.rand((400, 2), generator=g) * 200
+    proposals = torch.cat((xy, xy + 20 + torch.rand((400, 2), generator=g) * 40), 1)
+    gt = torch.tensor([[50.0, 50.0, 80.0, 120.0]])
+    scores = torch.rand(400, generator=g)
+    lookup = {tuple(b.tolist()): s for b, s in zip(proposals, scores, strict=True)}
+    sampler = RegionSampler(regions_per_image=64, hard_negative_fraction=0.5,
+                            hard_negative_pool=128)
+    by_fn = sampler(proposals, gt, generator=torch.Generator().manual_seed(1),
+                    score_fn=lambda b: torch.stack([lookup[tuple(x.tolist())] for x in b]))
+    by_table = sampler(proposals, gt, generator=torch.Generator().manual_seed(1),
+                       proposal_scores=scores)
+    assert torch.equal(by_fn.boxes, by_table.boxes)
+    with pytest.raises(ValueError, match="do not match"):
+        sampler(proposals, gt, proposal_scores=scores[:10])

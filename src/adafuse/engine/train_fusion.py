@@ -259,8 +259,11 @@ def fusion_training_step(
                 return torch.stack([e.score_regions(f[i : i + 1], b)
                                     for e, f in zip(experts, fmaps, strict=True)]).mean(0)
 
+            hard = sampler.hard_negative_fraction > 0
+            known = batch.window_scores[i] if isinstance(batch, CachedBatch) else None
             s = sampler(proposals(size), boxes[~ignore], boxes[ignore], generator=generator,
-                        score_fn=score if sampler.hard_negative_fraction > 0 else None)
+                        score_fn=score if hard and known is None else None,
+                        proposal_scores=known if hard else None)
             regions.append(s.boxes.to(device))
             labels.append(s.labels)
             present = torch.ones(m, dtype=torch.bool)
@@ -444,7 +447,8 @@ def _train_head(cfg: TrainFusionConfig, detector: FusedDetector,
     loop_cfg, collate = cfg, collate_multimodal
     if cfg.expert_cache:
         train_ds = ExpertMapCache(dataset=train_ds, experts=list(detector.experts),
-                                  device=device, progress=cfg.progress and rank == 0)
+                                  device=device, proposals=proposals,
+                                  progress=cfg.progress and rank == 0)
         # The maps are in this process's memory: no loader workers to copy them to.
         loop_cfg, collate = replace(cfg, workers=0), collate_cached
     for e in detector.experts:

@@ -184,6 +184,7 @@ class RegionSampler:
         ignored_gt_boxes: Tensor | None = None,
         generator: torch.Generator | None = None,
         score_fn: Callable[[Tensor], Tensor] | None = None,
+        proposal_scores: Tensor | None = None,
     ) -> SampledRegions:
         """Sample regions for one image.
 
@@ -194,7 +195,16 @@ class RegionSampler:
             generator: source of randomness; equal generator states give equal samples.
             score_fn: maps (K, 4) boxes to (K,) person scores (higher = more person-like) for
                 hard-negative selection; None draws all background uniformly.
+            proposal_scores: instead of ``score_fn``, (N,) scores of the proposals computed
+                beforehand (stage 2 from cached expert maps).
         """
+        if score_fn is not None and proposal_scores is not None:
+            raise ValueError("pass score_fn or proposal_scores, not both")
+        if proposal_scores is not None:
+            if proposal_scores.shape != (proposals.reshape(-1, 4).shape[0],):
+                raise ValueError(f"proposal_scores {tuple(proposal_scores.shape)} do not match "
+                                 f"{proposals.reshape(-1, 4).shape[0]} proposals")
+            known = proposal_scores.detach().reshape(-1)
         boxes = proposals.to(torch.float32).reshape(-1, 4)
         gt = gt_boxes.to(torch.float32).reshape(-1, 4)
         # A degenerate (zero-area) box has undefined IoU and an infinite log-size target.
@@ -215,10 +225,14 @@ class RegionSampler:
         n_fg = min(self.max_foreground, int(fg_idx.numel()))
         n_bg = min(self.regions_per_image - n_fg, int(bg_idx.numel()))
         fg_idx = _choose(fg_idx, n_fg, generator)
-        n_hard = int(round(self.hard_negative_fraction * n_bg)) if score_fn is not None else 0
+        scored = score_fn is not None or proposal_scores is not None
+        n_hard = int(round(self.hard_negative_fraction * n_bg)) if scored else 0
         if n_hard > 0:
             pool = _choose(bg_idx, self.hard_negative_pool, generator)
-            scores = score_fn(boxes[pool]).detach().reshape(-1)
+            # Background never includes the appended ground-truth boxes (IoU 1 with a
+            # person), so a pool index is a proposal's.
+            scores = (known[pool.to(known.device)] if proposal_scores is not None
+                      else score_fn(boxes[pool])).detach().reshape(-1)
             hard = pool[torch.argsort(scores.to(pool.device), descending=True)[:n_hard]]
             rest = bg_idx[~torch.isin(bg_idx, hard)]
             bg_idx = torch.cat((hard, _choose(rest, n_bg - hard.numel(), generator)))
