@@ -7,7 +7,7 @@ and memory over a long stream.
 
 Per frame, the MoDE detector gets the raw sensor arrays (uint8 RGB, uint16 depth in mm) and
 its time covers everything up to the final boxes: encoding (BGR, jet depth, means), flow (for
-models with a flow expert), backbones, region heads, gate, NMS. Faster R-CNN
+models with a flow expert), backbones, window table, pooling, heads, fusion, NMS. Faster R-CNN
 (``fasterrcnn_mobilenet_v3_large_320_fpn(weights=None, weights_backbone=None)``: untrained,
 its speed does not depend on its weights much; it resizes the frame to 320 px on the short
 side itself) gets the same RGB frame as a float tensor, conversion included. The two run
