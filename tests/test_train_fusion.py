@@ -319,3 +319,14 @@ def test_a_run_folder_of_the_previous_version_evaluates_to_the_same_numbers(expe
     after, _ = evaluate_runs([runs["rgb"], runs["depth"], tmp_path / "mode"], data=data,
                              split="test", device="cpu", progress=False)
     assert after["methods"] == before["methods"]
+
+
+def test_a_run_written_before_the_expert_cache_setting_compares_as_uncached():
+    from adafuse.engine.common import settings_diff
+
+    old = {"method": "mode", "lr": 0.001}  # a config.json of the previous version
+    same = settings_diff(old, {"method": "mode", "lr": 0.001, "expert_cache": False},
+                         ignore=set(), path_keys=set())
+    other = settings_diff(old, {"method": "mode", "lr": 0.001, "expert_cache": True},
+                          ignore=set(), path_keys=set())
+    assert same == [] and other == ["expert_cache"]

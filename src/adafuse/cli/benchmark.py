@@ -60,6 +60,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="stage-2 optimizer of MoDE and late fusion (train-fusion --optimizer; "
                    "default: each its measured best, adamw for MoDE, sgd (the paper's) for "
                    "late fusion, whose classifier overfits the val frames with adamw)")
+    p.add_argument("--expert-cache", action="store_true",
+                   help="stage 2 of MoDE and late fusion from the experts' maps cached once "
+                   "per frame (train-fusion --expert-cache: about 5x faster steps; stage-2 "
+                   "dropout then acts on the backbones' output maps only)")
     p.add_argument("--fusion-lr", type=positive_float, default=None,
                    help="stage-2 learning rate (default: 0.001 with adamw; 0.005 with sgd, "
                    "which suits 1500 steps (the paper: 0.001 for 2500-10000))")
@@ -95,6 +99,7 @@ def run(args: argparse.Namespace) -> int:
         modalities=args.modalities, expert_iters=args.expert_iters,
         fusion_iters=args.fusion_iters, expert_lr=args.expert_lr,
         fusion_lr=args.fusion_lr, fusion_optimizer=args.fusion_optimizer,
+        expert_cache=args.expert_cache,
         scale=args.scale, jobs=args.jobs, channel_fusion=not args.no_channel_fusion,
         augment=not args.no_augment, max_test_images=args.max_test_images or None,
         given_experts=tuple(args.expert), device=args.device,

@@ -65,11 +65,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "regressed boxes weighted by the fusion's weights), 'posterior' (weighted by "
                    "each expert's share of the fused person probability) or a modality name "
                    "(that expert's boxes, as the authors' release does with rgb)")
-    p.add_argument("--no-expert-cache", action="store_true",
-                   help="run the frozen experts' backbones on every step's frames (the "
-                   "release's way, with stage-2 dropout after every backbone ReLU) instead of "
-                   "once per training frame, cached in memory (the default: several times "
-                   "faster; dropout then acts on the backbones' output maps only)")
+    p.add_argument("--expert-cache", action="store_true",
+                   help="run the frozen experts' backbones once per training frame and train "
+                   "from their maps, cached in memory (about 5x faster steps), instead of on "
+                   "every step's frames as the release does; stage-2 dropout then acts on the "
+                   "backbones' output maps only, not after each of their ReLUs, which changes "
+                   "what is learned (docs/results.md, 'The region pipeline')")
     p.add_argument("--hard-negative-fraction", type=float, default=0.5,
                    help="fraction of background regions chosen as the highest-scoring (mean "
                    "of the experts) of a random pool")
@@ -90,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
         fc_dropout=args.fc_dropout, sensor_dropout=args.sensor_dropout,
         train_split=args.train_split, gate_input=args.gate_input, box_source=args.box_source,
         hard_negative_fraction=args.hard_negative_fraction,
-        expert_cache=not args.no_expert_cache, seed=args.seed, device=args.device,
+        expert_cache=args.expert_cache, seed=args.seed, device=args.device,
         val_every=args.val_every,
         checkpoint_every=args.checkpoint_every, log_every=args.log_every, workers=args.workers,
         test_eval=not args.no_test_eval, max_eval_images=args.max_eval_images,

@@ -337,7 +337,8 @@ def _stage2_line(cfg: Any) -> str:
     for method, label in (("mode", "MoDE"), ("late", "late fusion")):
         st = stage2_settings(cfg, method)
         parts.append(f"{label} {st['optimizer']} lr {st['lr']}")
-    return ", ".join(parts)
+    cache = " (from cached expert maps)" if getattr(cfg, "expert_cache", False) else ""
+    return ", ".join(parts) + cache
 
 
 def report_benchmark(result: Any, *, command: str, log: Callable[[str], None] = print

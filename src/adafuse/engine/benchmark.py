@@ -83,6 +83,8 @@ class BenchmarkConfig:
     # None: each method's `FUSION_OPTIMIZERS` entry at its `FUSION_OPTIMIZER_LR`.
     fusion_lr: float | None = None
     fusion_optimizer: str | None = None  # train-fusion --optimizer for both, or None
+    # train-fusion --expert-cache for both (faster stage 2, dropout on the maps only)
+    expert_cache: bool = False
     scale: float = 1.0
     jobs: int = 2
     channel_fusion: bool = True
@@ -143,9 +145,11 @@ def fusion_sets(modalities: Sequence[str]) -> list[tuple[str, ...]]:
 
 
 def stage2_settings(cfg: BenchmarkConfig, method: str) -> dict[str, Any]:
-    """train-fusion's optimizer and lr for ``method`` under ``cfg`` (see `FUSION_OPTIMIZERS`)."""
+    """train-fusion's optimizer, lr (see `FUSION_OPTIMIZERS`) and expert cache for ``method``
+    under ``cfg``."""
     optimizer = cfg.fusion_optimizer or FUSION_OPTIMIZERS.get(method, "sgd")
-    return {"optimizer": optimizer, "lr": cfg.fusion_lr or FUSION_OPTIMIZER_LR[optimizer]}
+    return {"optimizer": optimizer, "lr": cfg.fusion_lr or FUSION_OPTIMIZER_LR[optimizer],
+            "expert_cache": cfg.expert_cache}
 
 
 def plan_jobs(cfg: BenchmarkConfig) -> tuple[list[Job], list[dict[str, Any]]]:

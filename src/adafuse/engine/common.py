@@ -146,11 +146,18 @@ def _normalise(key: str, value: Any, path_keys: set[str]) -> Any:
     return os.path.realpath(str(value))
 
 
+# Settings added after run folders were first written, with the value that a run written
+# without them had: such a run compares equal to one with that value.
+ADDED_SETTINGS: dict[str, Any] = {"expert_cache": False}
+
+
 def settings_diff(saved: dict[str, Any], current: dict[str, Any], *, ignore: set[str],
                   path_keys: set[str]) -> list[str]:
     """The keys of ``current`` (except ``ignore``) whose value differs from ``saved``'s; keys
-    in ``path_keys`` compare as resolved paths, so ``data`` and ``./data`` are the same."""
+    in ``path_keys`` compare as resolved paths, so ``data`` and ``./data`` are the same; a key
+    of `ADDED_SETTINGS` missing from ``saved`` has its value there."""
     current = json.loads(json.dumps(current))  # tuples compare as the saved lists
+    saved = {**ADDED_SETTINGS, **saved}
     return [k for k in current if k not in ignore
             and _normalise(k, saved.get(k), path_keys) != _normalise(k, current[k], path_keys)]
 

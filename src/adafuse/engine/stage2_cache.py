@@ -41,7 +41,11 @@ from adafuse.models.expert import FastRCNNExpert
 from adafuse.ops import SlidingWindowProposals
 from adafuse.ops.align_table import AlignWindowTable
 
-__all__ = ["CachedBatch", "CachedFrame", "ExpertMapCache", "collate_cached"]
+__all__ = ["MEMO_LIMIT_BYTES", "CachedBatch", "CachedFrame", "DecodedFrames", "ExpertMapCache",
+           "collate_cached"]
+
+# Decoded training frames are kept in memory up to this size (`DecodedFrames`).
+MEMO_LIMIT_BYTES = 2 * 2**30
 
 
 @dataclass
@@ -152,3 +156,35 @@ def collate_cached(frames: Sequence[CachedFrame]) -> CachedBatch:
                        ignore=[f.ignore for f in frames], sizes=[f.size for f in frames],
                        image_ids=[f.image_id for f in frames],
                        window_scores=[f.window_scores for f in frames])
+
+
+class DecodedFrames(Dataset):
+    """A dataset's frames decoded and encoded once, then served from memory: stage 2 reads the
+    same few hundred val frames every epoch (1500 steps of 2 frames are 15 passes over the
+    192 of the default preset), and decoding them is most of an uncached step's data work.
+    The samples are the dataset's own, so training is unchanged, bit for bit.
+
+    Decoding happens on first access, in the process that reads (the training loop runs it
+    without loader workers, whose copies would be lost). `fits` says whether a dataset's
+    frames stay under ``limit`` bytes.
+    """
+
+    def __init__(self, dataset: Dataset) -> None:
+        self.dataset = dataset
+        self.frames: dict[int, object] = {}
+
+    @staticmethod
+    def fits(dataset: Dataset, limit: int = MEMO_LIMIT_BYTES) -> bool:
+        if len(dataset) == 0:
+            return False
+        first = dataset[0]
+        per_frame = sum(x.element_size() * x.numel() for x in first.images)
+        return per_frame * len(dataset) <= limit
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int):
+        if index not in self.frames:
+            self.frames[index] = self.dataset[index]
+        return self.frames[index]

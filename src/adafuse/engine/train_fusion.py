@@ -54,7 +54,12 @@ from adafuse.engine.experts_io import (
 )
 from adafuse.engine.fused_eval import MethodResults, detect_all
 from adafuse.engine.metrics import evaluate_by_condition
-from adafuse.engine.stage2_cache import CachedBatch, ExpertMapCache, collate_cached
+from adafuse.engine.stage2_cache import (
+    CachedBatch,
+    DecodedFrames,
+    ExpertMapCache,
+    collate_cached,
+)
 from adafuse.engine.train_expert import dataset_conditions
 from adafuse.engine.trainer import (
     CHECKPOINT_NAME,
@@ -115,10 +120,12 @@ class TrainFusionConfig:
     # "regions+frame", each expert's frame context too (CifarNet experts).
     gate_input: str = "regions"
     box_source: str = "gated"
-    # Run the frozen experts' backbones once per training frame and train from their cached
-    # maps (adafuse.engine.stage2_cache; stage-2 dropout then acts on the backbones' output
-    # only), or every step as the paper's release does (False).
-    expert_cache: bool = True
+    # Run the frozen experts' backbones on every step's frames, with stage-2 dropout after
+    # every backbone ReLU, as the paper's release does (False), or once per training frame and
+    # train from their cached maps (True: ~5x faster steps, but dropout then acts on the
+    # backbones' output maps only, which changes what is learned; adafuse.engine.stage2_cache
+    # and docs/results.md, "The region pipeline").
+    expert_cache: bool = False
     seed: int = 0
     device: str = "auto"
     images_per_batch: int = 2
@@ -451,6 +458,9 @@ def _train_head(cfg: TrainFusionConfig, detector: FusedDetector,
                                   progress=cfg.progress and rank == 0)
         # The maps are in this process's memory: no loader workers to copy them to.
         loop_cfg, collate = replace(cfg, workers=0), collate_cached
+    elif DecodedFrames.fits(train_ds):
+        # The same frames every epoch: decoded once, kept in this process (no workers).
+        train_ds, loop_cfg = DecodedFrames(train_ds), replace(cfg, workers=0)
     for e in detector.experts:
         e.set_dropout(relu_p=cfg.relu_dropout, fc_p=cfg.fc_dropout)
     gate_window: list[Tensor] = []  # (M,) mean gate weights of the steps since the last row
