@@ -13,7 +13,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import torch
 from torch import Tensor
 from torch.utils.data import Dataset
 
@@ -21,7 +20,8 @@ from adafuse.core.errors import AdafuseError
 from adafuse.data.flow import FlowSettings
 from adafuse.data.loader import DetectionDataset, RawCorruption, load_dataset_index
 
-__all__ = ["MultiModalBatch", "MultiModalDataset", "MultiModalSample", "collate_multimodal"]
+__all__ = ["MultiModalBatch", "MultiModalDataset", "MultiModalSample", "collate_multimodal",
+           "stack_padded"]
 
 
 @dataclass
@@ -128,20 +128,22 @@ class MultiModalDataset(Dataset):
         )
 
 
+def stack_padded(tensors: Sequence[Tensor]) -> Tensor:
+    """B tensors (C, H_i, W_i) -> (B, C, max H, max W), zero padded at the bottom and right."""
+    c, h, w = (max(t.shape[k] for t in tensors) for k in range(3))
+    stacked = tensors[0].new_zeros((len(tensors), c, h, w))
+    for i, t in enumerate(tensors):
+        stacked[i, :, : t.shape[1], : t.shape[2]] = t
+    return stacked
+
+
 def collate_multimodal(samples: Sequence[MultiModalSample]) -> MultiModalBatch:
     """Stack samples per modality (zero padding as `adafuse.data.loader.collate_samples`)."""
     if not samples:
         raise ValueError("cannot collate an empty list of samples")
-    images = []
-    for m in range(len(samples[0].images)):
-        c, h, w = (max(s.images[m].shape[k] for s in samples) for k in range(3))
-        stacked = torch.zeros((len(samples), c, h, w), dtype=samples[0].images[m].dtype)
-        for i, s in enumerate(samples):
-            x = s.images[m]
-            stacked[i, :, : x.shape[1], : x.shape[2]] = x
-        images.append(stacked)
     return MultiModalBatch(
-        images=tuple(images),
+        images=tuple(stack_padded([s.images[m] for s in samples])
+                     for m in range(len(samples[0].images))),
         boxes=[s.boxes for s in samples],
         ignore=[s.ignore for s in samples],
         distances=[s.distances for s in samples],

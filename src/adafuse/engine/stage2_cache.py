@@ -35,6 +35,7 @@ from torch import Tensor
 from torch.utils.data import Dataset
 from tqdm.auto import tqdm
 
+from adafuse.data.multimodal import stack_padded
 from adafuse.detector import uses_table
 from adafuse.detector.tables import AlignPrefilter
 from adafuse.models.expert import FastRCNNExpert
@@ -144,15 +145,9 @@ def collate_cached(frames: Sequence[CachedFrame]) -> CachedBatch:
     """Stack cached frames per expert (zero padding at the bottom and right)."""
     if not frames:
         raise ValueError("cannot collate an empty list of frames")
-    maps = []
-    for k in range(len(frames[0].feature_maps)):
-        c, h, w = (max(f.feature_maps[k].shape[d] for f in frames) for d in range(3))
-        stacked = frames[0].feature_maps[k].new_zeros((len(frames), c, h, w))
-        for i, f in enumerate(frames):
-            x = f.feature_maps[k]
-            stacked[i, :, :x.shape[1], :x.shape[2]] = x
-        maps.append(stacked)
-    return CachedBatch(feature_maps=tuple(maps), boxes=[f.boxes for f in frames],
+    maps = tuple(stack_padded([f.feature_maps[k] for f in frames])
+                 for k in range(len(frames[0].feature_maps)))
+    return CachedBatch(feature_maps=maps, boxes=[f.boxes for f in frames],
                        ignore=[f.ignore for f in frames], sizes=[f.size for f in frames],
                        image_ids=[f.image_id for f in frames],
                        window_scores=[f.window_scores for f in frames])
