@@ -5,10 +5,10 @@
     result.boxes, result.scores         # (D, 4) (x1, y1, x2, y2) pixels, (D,)
     result.weights, result.frame_weights  # per detection (D, M) and per frame (M,)
 
-It runs the same computation as ``adafuse evaluate`` (`adafuse.engine.fused_eval.detect_all`):
-every present expert scores the model's sliding windows, regions that no present expert
-scores above the threshold are dropped (a convex mixture cannot exceed its largest term),
-the fusion rule mixes the rest, then clipping, NMS 0.3 and at most 100 detections.
+It runs the evaluation's region path (`adafuse.detector.RegionPipeline`, what
+``adafuse evaluate`` runs): every present expert's backbone, candidate windows, the model's
+fusion rule (`adafuse.fusion.rules`) on the regions that can pass the threshold, then
+clipping, NMS 0.3 and at most 100 detections.
 
 Missing sensors: pass None. MoDE, switching and average renormalise over the experts whose
 sensors are there; late fusion, channel fusion (``rgb+depth``), a single expert without its
@@ -24,8 +24,8 @@ Streams: a model with a flow expert computes optical flow from the previous RGB 
 to the same detector; call `Detector.reset` between unrelated clips (the first frame of a
 stream gets zero flow, as a sequence's first frame in the dataset).
 
-Speed (``fast=True``, the default; docs/deployment.md has the measurements): the same
-quantities, computed with less work and fewer synchronisation points:
+Speed of RoI max pooling models (``fast=True``, the default; docs/deployment.md has the
+measurements): the same quantities, computed with less work and fewer synchronisation points:
 
 * backbones on channels-last copies of the weights (oneDNN's fast kernels for any input),
   the experts side by side in threads with one torch thread each (`expert_threads`);
@@ -35,17 +35,16 @@ quantities, computed with less work and fewer synchronisation points:
   threshold, and the heads and the gate's first layer read the pooled maps in their
   gathered layout (`adafuse.deploy.regions`).
 
-RoI Align experts (``cifarnet-bn-align``) sample each window at its exact coordinates, so
-windows do not share pooled maps and there is no table to look up; their fast path runs the
-evaluation's heads, but only on the windows that an exact linear pre-filter
-(`adafuse.deploy.regions.AlignPrefilter`: RoI Align of per-bin score maps, computed for all
-windows at once from separable bilinear weights, `AlignWindowTable`) cannot rule out.
+RoI Align experts (``cifarnet-bn-align``, the shipped models) sample each window at its
+exact coordinates, so windows do not share pooled maps; they detect through the pipeline
+itself: every window's logit from the separable window table, the exact heads on the few
+hundred candidates (``fast=False``: every window scored, the pipeline's reference).
 
-Pooling is exact; the sums are in another order, so scores agree with the evaluation's to
-float32 rounding (~1e-7). NMS then sometimes breaks a near-tie between two overlapping
-windows (often two windows over the same feature cells) the other way, so a frame's list
-can differ from the evaluation's in which of two near-equal windows is kept; over the test
-split AP is the same (15.66 vs 15.65). ``fast=False`` runs the evaluation's code path.
+The max-pooling path pools exactly; its sums are in another order, so scores agree with the
+evaluation's to float32 rounding (~1e-7). NMS then sometimes breaks a near-tie between two
+overlapping windows (often two windows over the same feature cells) the other way, so a
+frame's list can differ from the evaluation's in which of two near-equal windows is kept;
+over the test split AP is the same (15.66 vs 15.65).
 """
 
 from __future__ import annotations
