@@ -165,6 +165,7 @@ class RegionPipeline:
         clock = _Clock(timings)
         thr = self.score_threshold
         used = self._used(feature_maps, present)
+        # 1. Candidates (every window where a method has no exact bound).
         keep, full = self._candidates(feature_maps, windows, present, used, clock)
         n = int(windows.shape[0])
         rows = (torch.arange(n, device=windows.device) if self._score_all
