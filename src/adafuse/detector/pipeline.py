@@ -224,6 +224,8 @@ class RegionPipeline:
         table, which score every window to find theirs."""
         floor = probability_logit(self.score_threshold) - PREFILTER_MARGIN
         keep = torch.zeros(int(windows.shape[0]), dtype=torch.bool, device=windows.device)
+        if self._score_all:  # every window is scored anyway: no table to consult
+            return keep, {}
         for m in used:
             if m in self._prefilters:
                 table = self._table(windows, feature_maps[m].shape[-2:], self.experts[m])
