@@ -322,11 +322,12 @@ def test_a_run_folder_of_the_previous_version_evaluates_to_the_same_numbers(expe
 
 
 def test_a_run_written_before_the_expert_cache_setting_compares_as_uncached():
-    from adafuse.engine.common import settings_diff
+    from adafuse.core.settings import settings_diff
+    from adafuse.engine.common import ADDED_SETTINGS
 
     old = {"method": "mode", "lr": 0.001}  # a config.json of the previous version
     same = settings_diff(old, {"method": "mode", "lr": 0.001, "expert_cache": False},
-                         ignore=set(), path_keys=set())
+                         defaults=ADDED_SETTINGS)
     other = settings_diff(old, {"method": "mode", "lr": 0.001, "expert_cache": True},
-                          ignore=set(), path_keys=set())
+                          defaults=ADDED_SETTINGS)
     assert same == [] and other == ["expert_cache"]

@@ -140,6 +140,7 @@ def _run_scale(run_dir: Path) -> float:
 
 def _run_folders(args: argparse.Namespace) -> int:
     from adafuse.core.errors import AdafuseError
+    from adafuse.core.files import write_json
     from adafuse.data.loader import load_dataset_index
     from adafuse.engine.coco_io import (
         frames_from_records,
@@ -148,7 +149,6 @@ def _run_folders(args: argparse.Namespace) -> int:
         results_file_name,
         write_coco_results,
     )
-    from adafuse.engine.common import write_json
     from adafuse.engine.evaluate import (
         evaluate_runs,
         format_lamr_report,

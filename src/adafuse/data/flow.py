@@ -33,8 +33,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -42,6 +40,7 @@ import cv2
 import numpy as np
 
 from adafuse.core.errors import AdafuseError
+from adafuse.core.files import atomic_write_bytes
 
 __all__ = [
     "FLOW_ENCODING_VERSION",
@@ -177,20 +176,11 @@ def _file_digest(*paths: Path) -> str:
 
 
 def atomic_write_png(path: Path, image: np.ndarray) -> None:
-    """Write a PNG via a temporary file in the same folder and an atomic rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-        if not ok:
-            raise AdafuseError(f"{path}: PNG encoding failed")
-        with open(tmp, "wb") as fh:
-            fh.write(buf.tobytes())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write a PNG atomically (`atomic_write_bytes`, not flushed to disk: a cache)."""
+    ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    if not ok:
+        raise AdafuseError(f"{path}: PNG encoding failed")
+    atomic_write_bytes(path, buf.tobytes(), fsync=False)
 
 
 class FlowCache:

@@ -62,6 +62,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from adafuse.core.device import resolve_device
 from adafuse.core.errors import AdafuseError
 from adafuse.deploy.inputs import EncodedFrame, FrameEncoder, sensors_for
 from adafuse.deploy.regions import FlatHeads, LinearPrefilter, RoIPoolPlan, head_is_linear
@@ -222,7 +223,7 @@ class Detector:
         if max_detections < 1:
             raise AdafuseError(f"max_detections must be >= 1, got {max_detections}")
         self.model = model
-        self.device = _resolve_device(device)
+        self.device = resolve_device(device)
         self.score_threshold = float(score_threshold)
         self.nms_threshold = float(nms_threshold)
         self.max_detections = int(max_detections)
@@ -649,15 +650,3 @@ class Detector:
                                frame_weights=frame_weights.cpu().numpy().astype(np.float32),
                                modalities=self.modalities, present=tuple(present),
                                timings=timings, bad_sensors=dict(frame.bad_sensors))
-
-
-def _resolve_device(device: str) -> torch.device:
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, TypeError):
-        raise AdafuseError(f"bad device {device!r}; use cpu, cuda, cuda:N or auto") from None
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise AdafuseError(f"device {device!r}: CUDA is not available here")
-    return dev

@@ -37,7 +37,6 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
-import os
 import shutil
 import signal
 import sys
@@ -54,6 +53,8 @@ from tqdm.auto import tqdm
 
 from adafuse import __version__
 from adafuse.core.errors import AdafuseError
+from adafuse.core.files import read_json, write_json
+from adafuse.core.settings import settings_diff
 from adafuse.deploy.annotate import VideoSink, draw_frame
 from adafuse.deploy.detector import STAGES, Detector, FrameDetections, MissingSensorError
 from adafuse.deploy.inputs import SENSORS, jet_depth_bgr, sensors_for
@@ -66,6 +67,14 @@ RUN_MARKER = "run.json"
 # Seconds between the JSON checkpoints of a run. Each checkpoint rewrites the whole files, so
 # the interval also grows to 20x the last write's time (at most ~5% of the run spent saving).
 CHECKPOINT_SECONDS = 10.0
+
+
+_NOT_RESUMABLE = "the output cannot be resumed (pass --overwrite to start again)"
+
+
+def _save_json(path: Path, obj: Any) -> None:
+    # Compact and in insertion order: these files are rewritten every checkpoint.
+    write_json(path, obj, indent=1, sort_keys=False)
 
 
 class Terminated(KeyboardInterrupt):
@@ -121,24 +130,6 @@ def _empty(detector: Detector, present: tuple[bool, ...]) -> FrameDetections:
                            timings=dict.fromkeys(STAGES, 0.0))
 
 
-def _write_json(path: Path, obj: Any) -> None:
-    """Replace ``path`` atomically: a reader (or a run killed meanwhile) sees the old file or
-    the new one, never half of one."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1) + "\n")
-    os.replace(tmp, path)
-
-
-def _read_json(path: Path) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise AdafuseError(f"{path}: missing; the output cannot be resumed (pass "
-                           "--overwrite to start again)") from None
-    except (OSError, ValueError) as exc:
-        raise AdafuseError(f"{path}: not readable JSON ({exc}); the output cannot be resumed "
-                           "(pass --overwrite to start again)") from None
-
 
 def _model_sha256(detector: Detector) -> str:
     """A digest of everything in the model that changes detections: weights, fusion rule,
@@ -191,19 +182,19 @@ def _load_for_resume(out: Path, settings: dict[str, Any], frames: list[FolderFra
     if not out.is_dir() or not marker.is_file():
         raise AdafuseError(f"{out}: exists and is not an adafuse detect output (no "
                            f"{RUN_MARKER}); cannot resume it")
-    run = _read_json(marker)
+    run = read_json(marker, "detect run", hint=_NOT_RESUMABLE)
     old = run.get("settings") if isinstance(run, dict) else None
     if not isinstance(old, dict):
         raise AdafuseError(f"{marker}: no settings recorded (written by an older adafuse "
                            "detect); cannot resume it, pass --overwrite to start again")
-    changed = [f"{k}: {old.get(k)!r} there, {settings.get(k)!r} now"
-               for k in sorted(set(old) | set(settings)) if old.get(k) != settings.get(k)]
+    changed = [f"{k}: {old.get(k)!r} there, {settings[k]!r} now"
+               for k in sorted(settings_diff(old, settings))]
     if changed:
         raise AdafuseError(f"{out}: made with other settings or another model ("
                            + "; ".join(changed) + "); resume with the command that made it, or "
                            "pass --overwrite to start again")
-    records = _read_json(out / "frames.json")
-    entries = _read_json(out / "results.json")
+    records = read_json(out / "frames.json", "frame records", hint=_NOT_RESUMABLE)
+    entries = read_json(out / "results.json", "COCO results", hint=_NOT_RESUMABLE)
     if not isinstance(records, list) or not isinstance(entries, list):
         raise AdafuseError(f"{out}: frames.json and results.json must be JSON lists")
     if len(records) > len(frames):
@@ -362,12 +353,12 @@ class _Writer:
         records = self.done.records[:]
         # A frame's results are appended just before its record: an interrupt between the
         # two leaves results of a frame that is not done.
-        _write_json(self.out / "results.json",
-                    [e for r in self.done.results[:len(records)] for e in r])
-        _write_json(self.out / "frames.json", records)
+        _save_json(self.out / "results.json",
+                   [e for r in self.done.results[:len(records)] for e in r])
+        _save_json(self.out / "frames.json", records)
         c = self.counts()
         d = self.detector
-        _write_json(self.out / RUN_MARKER, {
+        _save_json(self.out / RUN_MARKER, {
             "adafuse": __version__, "model": d.name,
             "model_source": str(d.model.source) if d.model.source else None,
             "modalities": list(d.modalities), "method": d.model.method,

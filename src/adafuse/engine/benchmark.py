@@ -36,7 +36,9 @@ from pathlib import Path
 from typing import Any
 
 from adafuse.core.errors import AdafuseError
-from adafuse.engine.common import settings_diff, write_json
+from adafuse.core.files import write_json
+from adafuse.core.settings import settings_diff
+from adafuse.engine.common import ADDED_SETTINGS
 
 __all__ = ["FUSION_OPTIMIZERS", "FUSION_OPTIMIZER_LR", "BenchmarkConfig", "BenchmarkResult",
            "Job", "fusion_sets", "plan_jobs", "run_benchmark", "set_name", "stage2_settings"]
@@ -253,7 +255,8 @@ def _run_state(job: Job, planned: dict[str, Any]) -> str:
     except ValueError as exc:
         raise AdafuseError(f"{cfg_path}: unreadable run config ({exc})") from None
     ignore = _NOT_LEARNED | _SOLVER_KEYS if job.iters == 0 else _NOT_LEARNED
-    diff = settings_diff(saved, planned, ignore=ignore, path_keys=_PATH_KEYS)
+    diff = settings_diff(saved, planned, ignore=ignore, path_keys=_PATH_KEYS,
+                         defaults=ADDED_SETTINGS)
     if diff:
         details = ", ".join(f"{k}: {saved.get(k)!r} here, {planned[k]!r} planned" for k in diff)
         raise AdafuseError(f"{run_dir}: holds a run with other settings ({details}); choose "

@@ -20,9 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import random
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,11 +32,11 @@ from safetensors.torch import save as st_save
 from torch import Tensor
 
 from adafuse.core.errors import AdafuseError
+from adafuse.core.files import atomic_write_bytes, tensor_digest
 
 __all__ = [
     "CHECKPOINT_FORMAT",
     "Checkpoint",
-    "atomic_write_bytes",
     "capture_rng_state",
     "load_checkpoint",
     "load_matching_weights",
@@ -46,7 +44,6 @@ __all__ = [
     "restore_rng_state",
     "save_checkpoint",
     "save_weights",
-    "tensor_digest",
 ]
 
 CHECKPOINT_FORMAT = "1"
@@ -62,32 +59,6 @@ class Checkpoint:
     step: int
     config: dict[str, Any]
     rng: dict[str, Any]
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temporary file, fsync and an atomic rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
-def tensor_digest(tensors: dict[str, Tensor]) -> str:
-    """sha256 over names, dtypes, shapes and bytes of ``tensors`` in sorted name order."""
-    h = hashlib.sha256()
-    for name in sorted(tensors):
-        t = tensors[name].detach().cpu().contiguous()
-        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
-        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
-    return h.hexdigest()
 
 
 def capture_rng_state() -> tuple[dict[str, Tensor], dict[str, Any]]:

@@ -16,7 +16,6 @@ from __future__ import annotations
 import glob
 import json
 import math
-import os
 import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -26,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from adafuse.core.errors import AdafuseError
+from adafuse.core.files import atomic_write_text, read_json
 from adafuse.engine.metrics import ImageResult, average_precision, evaluate_by_condition
 
 __all__ = [
@@ -47,19 +47,6 @@ __all__ = [
 ]
 
 _NUMBER = (int, float)
-
-
-def _read_json(path: Path, what: str) -> Any:
-    if not path.is_file():
-        raise AdafuseError(f"{path}: no such {what} file")
-    try:
-        with path.open("rb") as f:
-            return json.load(f)
-    except json.JSONDecodeError as exc:
-        raise AdafuseError(f"{path}: not valid JSON ({exc.msg}; line {exc.lineno}, "
-                           f"column {exc.colno})") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise AdafuseError(f"{path}: cannot read the {what} file ({exc})") from None
 
 
 def _is_number(v: Any) -> bool:
@@ -147,7 +134,7 @@ def load_ground_truth(path: str | Path, split: str | None = None) -> GroundTruth
     None): their person boxes, ignore flags, distances and condition labels. Annotations of
     other categories are left out."""
     path = Path(path)
-    data = _read_json(path, "annotations")
+    data = read_json(path, "annotations")
     if not isinstance(data, dict):
         raise AdafuseError(f"{path}: expected a COCO annotations object, got "
                            f"{type(data).__name__}")
@@ -302,7 +289,7 @@ def load_detections(path: str | Path, gt: GroundTruth) -> Detections:
     """Read a COCO results file scored against ``gt``; every entry is validated (module
     docstring). Detections of images outside ``gt``'s split are counted and left out."""
     path = Path(path)
-    entries = _read_json(path, "detections")
+    entries = read_json(path, "detections")
     if not isinstance(entries, list):
         raise AdafuseError(f"{path}: expected a JSON list of detections (the COCO results "
                            f"format), got {type(entries).__name__}")
@@ -395,9 +382,7 @@ def write_coco_results(path: str | Path, frames: Iterable[FrameDetections], *,
     Raises ValueError for mismatched lengths or a non-finite value."""
     path = Path(path)
     lines = list(_lines(frames, category_id))
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("[\n" + ",\n".join(lines) + ("\n" if lines else "") + "]\n")
-    os.replace(tmp, path)
+    atomic_write_text(path, "[\n" + ",\n".join(lines) + ("\n" if lines else "") + "]\n")
     return len(lines)
 
 

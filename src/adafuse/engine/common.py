@@ -5,7 +5,6 @@ resume settings check, atomic JSON files."""
 from __future__ import annotations
 
 import csv
-import json
 import math
 import os
 from collections.abc import Iterator, Sequence
@@ -17,23 +16,10 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DistributedSampler
 
-from adafuse.core.errors import AdafuseError
+from adafuse.core.device import resolve_device
 
-__all__ = ["CsvLog", "StepBatches", "augment_seed", "check_resume", "resolve_device",
-           "run_distributed", "settings_diff", "setup_distributed", "step_seed", "write_json"]
-
-
-def resolve_device(name: str, local_rank: int = 0) -> torch.device:
-    """``auto`` -> ``cuda:<local_rank>`` if CUDA is available, else ``cpu``."""
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda"):
-        if not torch.cuda.is_available():
-            raise AdafuseError(f"--device {name}: CUDA is not available on this machine")
-        return torch.device(name if ":" in name else f"cuda:{local_rank}")
-    if name != "cpu":
-        raise AdafuseError(f"--device must be auto, cpu or cuda[:N], got {name!r}")
-    return torch.device("cpu")
+__all__ = ["ADDED_SETTINGS", "CsvLog", "StepBatches", "augment_seed", "run_distributed",
+           "setup_distributed", "step_seed"]
 
 
 def step_seed(seed: int, step: int, rank: int) -> int:
@@ -132,44 +118,10 @@ class CsvLog:
             self.tb.close()
 
 
-def write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
-
-
-def _normalise(key: str, value: Any, path_keys: set[str]) -> Any:
-    if key not in path_keys or value is None:
-        return value
-    if isinstance(value, list | tuple):
-        return [os.path.realpath(str(v)) for v in value]
-    return os.path.realpath(str(value))
-
-
 # Settings added after run folders were first written, with the value that a run written
-# without them had: such a run compares equal to one with that value.
+# without them had: such a run compares equal to one with that value (`settings_diff`'s
+# ``defaults``).
 ADDED_SETTINGS: dict[str, Any] = {"expert_cache": False}
-
-
-def settings_diff(saved: dict[str, Any], current: dict[str, Any], *, ignore: set[str],
-                  path_keys: set[str]) -> list[str]:
-    """The keys of ``current`` (except ``ignore``) whose value differs from ``saved``'s; keys
-    in ``path_keys`` compare as resolved paths, so ``data`` and ``./data`` are the same; a key
-    of `ADDED_SETTINGS` missing from ``saved`` has its value there."""
-    current = json.loads(json.dumps(current))  # tuples compare as the saved lists
-    saved = {**ADDED_SETTINGS, **saved}
-    return [k for k in current if k not in ignore
-            and _normalise(k, saved.get(k), path_keys) != _normalise(k, current[k], path_keys)]
-
-
-def check_resume(saved: dict[str, Any], current: dict[str, Any], *, resumable: set[str],
-                 path_keys: set[str], path: Path) -> None:
-    """Refuse to resume a checkpoint whose settings differ from ``current`` (except the keys
-    in ``resumable``), paths compared resolved (`settings_diff`)."""
-    diff = settings_diff(saved, current, ignore=resumable, path_keys=path_keys)
-    if diff:
-        details = ", ".join(f"{k}: {saved.get(k)!r} -> {current[k]!r}" for k in diff)
-        raise AdafuseError(f"{path}: cannot --resume with different settings ({details})")
 
 
 def run_distributed(train: Any, cfg: Any, resume: bool) -> Any:

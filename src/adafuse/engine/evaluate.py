@@ -17,11 +17,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from adafuse.core.device import resolve_device
 from adafuse.core.errors import AdafuseError
 from adafuse.data.loader import RawCorruption, load_dataset_index
 from adafuse.data.multimodal import MultiModalDataset, MultiModalSample
 from adafuse.detector import FusedDetector
-from adafuse.engine.common import resolve_device
 from adafuse.engine.experts_io import (
     ExpertRun,
     load_expert_run,

@@ -42,6 +42,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from adafuse.core.errors import AdafuseError
+from adafuse.core.files import read_json, write_json
 from adafuse.data.corruptions import (
     CORRUPTIONS,
     DEFAULT_CORRUPTIONS,
@@ -51,7 +52,6 @@ from adafuse.data.corruptions import (
 )
 from adafuse.data.loader import load_dataset_index
 from adafuse.data.modalities import get_modality
-from adafuse.engine.common import write_json
 from adafuse.engine.evaluate import SensorDrop, evaluate_runs
 from adafuse.engine.metrics import json_ready
 
@@ -120,18 +120,9 @@ class BenchGroup:
         return tuple(out)
 
 
-def _read_json(path: Path, what: str) -> Any:
-    try:
-        return json.loads(path.read_text())
-    except OSError as exc:
-        raise AdafuseError(f"{path}: cannot read {what} ({exc.strerror})") from None
-    except ValueError as exc:
-        raise AdafuseError(f"{path}: {what} is not valid JSON ({exc})") from None
-
-
 def _run_modalities(run: Path, bench: Path) -> list[str]:
     """The expert modalities a train-expert or train-fusion run uses."""
-    cfg = _read_json(run / "config.json", "the run config")
+    cfg = read_json(run / "config.json", "run config")
     if "modality" in cfg:
         return [str(cfg["modality"])]
     if "experts" not in cfg:
@@ -145,7 +136,7 @@ def _run_modalities(run: Path, bench: Path) -> list[str]:
         if path is None:
             raise AdafuseError(f"{run / 'config.json'}: expert run {e} not found (nor under "
                                f"{bench})")
-        mods.append(str(_read_json(path / "config.json", "the run config")["modality"]))
+        mods.append(str(read_json(path / "config.json", "run config")["modality"]))
     return mods
 
 
@@ -157,7 +148,7 @@ def load_bench(bench: str | Path) -> tuple[Path, list[BenchGroup]]:
     if not path.is_file():
         raise AdafuseError(f"{path}: no benchmark.json (make the folder with `adafuse "
                            "benchmark`)")
-    spec = _read_json(path, "the benchmark description")
+    spec = read_json(path, "benchmark description")
     if not isinstance(spec, dict) or "data" not in spec or not spec.get("groups"):
         raise AdafuseError(f"{path}: needs 'data' and a non-empty 'groups' list")
     data = Path(spec["data"])
@@ -468,7 +459,7 @@ def run_robustness(
     plans = {g.key: plan_cells(names, severities, g) for g in groups}
     out.mkdir(parents=True, exist_ok=True)
     settings_path = out / "robustness_settings.json"
-    previous = _read_json(settings_path, "the settings") if settings_path.is_file() else {}
+    previous = read_json(settings_path, "settings") if settings_path.is_file() else {}
     frames_note = "fixed by --max-images"
     if max_images is not None:
         frames = min(int(max_images), test_frames)

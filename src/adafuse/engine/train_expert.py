@@ -45,13 +45,14 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 from adafuse.core.errors import AdafuseError
+from adafuse.core.files import tensor_digest, write_json
 from adafuse.data.augment import TrainAugmentation
 from adafuse.data.flow import FlowSettings
 from adafuse.data.loader import Batch, DetectionDataset, collate_samples, load_dataset_index
 from adafuse.data.modalities import get_modality
 from adafuse.detector import RegionPipeline
-from adafuse.engine.checkpoint import load_matching_weights, save_weights, tensor_digest
-from adafuse.engine.common import run_distributed, write_json
+from adafuse.engine.checkpoint import load_matching_weights, save_weights
+from adafuse.engine.common import run_distributed
 from adafuse.engine.metrics import (
     APResult,
     ImageResult,

@@ -40,12 +40,13 @@ from torch import Tensor, nn
 from torch.utils.data import ConcatDataset, Dataset
 
 from adafuse.core.errors import AdafuseError
+from adafuse.core.files import tensor_digest, write_json
 from adafuse.data.flow import FlowSettings
 from adafuse.data.loader import load_dataset_index
 from adafuse.data.multimodal import MultiModalBatch, MultiModalDataset, collate_multimodal
 from adafuse.detector import FUSION_METHODS, FusedDetector, build_fusion_head, frame_context
-from adafuse.engine.checkpoint import save_weights, tensor_digest
-from adafuse.engine.common import run_distributed, write_json
+from adafuse.engine.checkpoint import save_weights
+from adafuse.engine.common import run_distributed
 from adafuse.engine.experts_io import (
     ExpertRun,
     check_compatible,

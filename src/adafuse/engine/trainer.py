@@ -39,13 +39,14 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler
 from tqdm.auto import tqdm
 
 from adafuse.core.errors import AdafuseError
+from adafuse.core.settings import check_resume
 from adafuse.engine.checkpoint import (
     Checkpoint,
     load_checkpoint,
     restore_rng_state,
     save_checkpoint,
 )
-from adafuse.engine.common import CsvLog, StepBatches, check_resume, step_seed
+from adafuse.engine.common import ADDED_SETTINGS, CsvLog, StepBatches, step_seed
 
 __all__ = ["CHECKPOINT_NAME", "LoopConfig", "StepOutput", "Trainer", "TrainerResult",
            "check_ranks_agree", "restore_checkpoint"]
@@ -260,7 +261,8 @@ def restore_checkpoint(
     `Checkpoint` (its ``step`` is where `Trainer.run` starts); AdafuseError naming the file
     when it does not fit this ``what`` (e.g. "model")."""
     ckpt = load_checkpoint(path)
-    check_resume(ckpt.config, settings, resumable=resumable, path_keys=path_keys, path=path)
+    check_resume(ckpt.config, settings, resumable=resumable, path_keys=path_keys, path=path,
+                 defaults=ADDED_SETTINGS)
     try:
         model.load_state_dict(ckpt.model)
         optimizer.load_state_dict(ckpt.optimizer)
