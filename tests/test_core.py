@@ -91,7 +91,8 @@ def test_read_json_names_the_file_and_what_is_wrong(tmp_path):
         read_json(tmp_path / "dir.json", "run")
     binary = tmp_path / "binary.json"
     binary.write_bytes(b"\xff\xfe\x00")
-    with pytest.raises(AdafuseError, match=r"binary\.json: (cannot read the x file|not valid JSON)"):
+    with pytest.raises(AdafuseError,
+                       match=r"binary\.json: (cannot read the x file|not valid JSON)"):
         read_json(binary, "x")
     good = tmp_path / "good.json"
     good.write_text('[1, {"a": 2}]')
