@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from adafuse.core.errors import AdafuseError
-from adafuse.data.loader import load_dataset_index
+from adafuse.data.annotations import load_dataset_index
 from adafuse.data.multimodal import MultiModalDataset, collate_multimodal
 from adafuse.detector import PIPELINE_STAGES, FusedDetector
 from adafuse.engine.experts_io import load_expert_run, load_fusion_head, shared_proposals

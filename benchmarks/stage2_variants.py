@@ -41,13 +41,13 @@ from torch.utils.data import ConcatDataset, DataLoader
 from tqdm import tqdm
 
 from adafuse.core.errors import AdafuseError
-from adafuse.data.loader import load_dataset_index
+from adafuse.data.annotations import condition_order, load_dataset_index
 from adafuse.data.multimodal import MultiModalDataset, collate_multimodal
 from adafuse.detector import FusedDetector
 from adafuse.engine.experts_io import load_expert_run, shared_proposals
 from adafuse.engine.fused_eval import detect_all
 from adafuse.engine.metrics import evaluate_by_condition
-from adafuse.engine.train_expert import dataset_conditions
+from adafuse.engine.stages import build_region_sampler
 from adafuse.engine.train_fusion import (
     build_fused_detector,
     build_fusion_config,
@@ -55,7 +55,7 @@ from adafuse.engine.train_fusion import (
     flow_settings_for,
 )
 from adafuse.fusion import Fusion, FusionRule, gate_weights, mixture_nll, person_log_odds
-from adafuse.ops import RegionSampler
+from adafuse.ops import sample_regions
 
 VARIANTS = ("frozen", "cls", "res", "logodds")
 
@@ -160,10 +160,7 @@ def run(args: argparse.Namespace) -> dict:
                                annotations=index) for s in args.split.split("+")]
     train_set = parts[0] if len(parts) == 1 else ConcatDataset(parts)
     proposals = shared_proposals(runs, parts[0][0].size[0])
-    sampler = RegionSampler(regions_per_image=cfg.regions_per_image,
-                            fg_fraction=cfg.fg_fraction,
-                            hard_negative_fraction=cfg.hard_negative_fraction,
-                            hard_negative_pool=cfg.hard_negative_pool)
+    sampler = build_region_sampler(cfg)
     generator = torch.Generator().manual_seed(args.seed)
     loader_generator = torch.Generator().manual_seed(args.seed)
     experts = list(det.experts)
@@ -180,17 +177,14 @@ def run(args: argparse.Namespace) -> dict:
             with torch.no_grad():
                 fmaps = [e.backbone(x.to(device)) for e, x in zip(experts, batch.images,
                                                                   strict=True)]
-                regions, labels = [], []
-                for i, (boxes, ignore, size) in enumerate(
-                        zip(batch.boxes, batch.ignore, batch.sizes, strict=True)):
-                    def score(b: Tensor, i: int = i, fmaps: list[Tensor] = fmaps) -> Tensor:
-                        return torch.stack([e.score_regions(f[i:i + 1], b)
-                                            for e, f in zip(experts, fmaps, strict=True)]
-                                           ).mean(0)
-                    s = sampler(proposals(size), boxes[~ignore], boxes[ignore],
-                                generator=generator, score_fn=score)
-                    regions.append(s.boxes)
-                    labels.append(s.labels)
+                def score(i: int, b: Tensor, fmaps: list[Tensor] = fmaps) -> Tensor:
+                    return torch.stack([e.score_regions(f[i:i + 1], b)
+                                        for e, f in zip(experts, fmaps, strict=True)]).mean(0)
+
+                sampled = list(sample_regions(sampler, proposals, batch.boxes, batch.ignore,
+                                              batch.sizes, generator=generator, score_fn=score))
+                regions = [s.boxes for s in sampled]
+                labels = [s.labels for s in sampled]
                 maps = [e.head.conv(e.head.pool(f, regions)) for e, f in zip(experts, fmaps,
                                                                              strict=True)]
             y = torch.cat(labels)
@@ -227,7 +221,7 @@ def run(args: argparse.Namespace) -> dict:
     results = detect_all(test_set, proposals, fused={"mode": det},
                          experts=dict(zip(mods, experts, strict=True)), device=device,
                          progress=True)
-    conditions = dataset_conditions(test_set.parts[0])
+    conditions = condition_order(test_set.parts[0].images)
     report: dict = {"variant": args.variant, "train_seconds": round(time.time() - start),
                     "modalities": mods, "experts": {}}
     for iou in (0.6, 0.4):

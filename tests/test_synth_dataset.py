@@ -13,7 +13,8 @@ from pycocotools.coco import COCO
 
 from adafuse.cli import main
 from adafuse.core.errors import AdafuseError
-from adafuse.data.synth.dataset import SynthConfig, generate_dataset, load_annotations
+from adafuse.data.annotations import load_annotations
+from adafuse.data.synth.dataset import SynthConfig, generate_dataset
 from adafuse.data.synth.frames import CONDITIONS, GroundTruthPolicy
 
 

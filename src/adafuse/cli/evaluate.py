@@ -141,7 +141,7 @@ def _run_scale(run_dir: Path) -> float:
 def _run_folders(args: argparse.Namespace) -> int:
     from adafuse.core.errors import AdafuseError
     from adafuse.core.files import write_json
-    from adafuse.data.loader import load_dataset_index
+    from adafuse.data.annotations import load_dataset_index
     from adafuse.engine.coco_io import (
         frames_from_records,
         image_scales,

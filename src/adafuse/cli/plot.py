@@ -84,7 +84,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {path}")
         return 0
 
-    from adafuse.data.loader import load_dataset_index
+    from adafuse.data.annotations import load_dataset_index
     from adafuse.engine.bench_report import pr_curve
 
     scale = args.scale

@@ -48,10 +48,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from adafuse.data.annotations import load_annotations
     from adafuse.data.synth.dataset import (
         SynthConfig,
         generate_dataset,
-        load_annotations,
         parse_size,
         parse_worlds,
         summarize,

@@ -12,12 +12,8 @@ from .common import HelpFormatter, add_run_options, positive_float, positive_int
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from adafuse.data.flow import FLOW_METHODS
     from adafuse.data.modalities import MODALITIES
-    from adafuse.engine.train_expert import (
-        ARCH_SOLVER_DEFAULTS,
-        LR_SCHEDULES,
-        OPTIMIZERS,
-        RECIPES,
-    )
+    from adafuse.engine.stages import OPTIMIZERS
+    from adafuse.engine.train_expert import ARCH_SOLVER_DEFAULTS, LR_SCHEDULES, RECIPES
 
     p = sub.add_parser(
         "train-expert",

@@ -9,7 +9,8 @@ from .common import HelpFormatter, add_run_options, positive_float, positive_int
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from adafuse.detector import FUSION_METHODS
-    from adafuse.engine.train_fusion import OPTIMIZERS, TRAIN_SPLITS
+    from adafuse.engine.stages import OPTIMIZERS
+    from adafuse.engine.train_fusion import TRAIN_SPLITS
     from adafuse.fusion import GATE_INPUTS
 
     p = sub.add_parser(

@@ -24,12 +24,12 @@ from torch import Tensor
 from torch.utils.data import Dataset
 
 from adafuse.core.errors import AdafuseError
+from adafuse.data.annotations import load_dataset_index
 from adafuse.data.augment import TrainAugmentation
 from adafuse.data.flow import FlowCache, FlowSettings
 from adafuse.data.modalities import FrameContext, get_modality, pixel_means
 
-__all__ = ["Batch", "DetectionDataset", "RawCorruption", "Sample", "collate_samples",
-           "load_dataset_index"]
+__all__ = ["Batch", "DetectionDataset", "RawCorruption", "Sample", "collate_samples"]
 
 # A corruption of raw sensor data (`adafuse.data.corruptions.FrameCorruption`):
 # ``(source, raw, image_id) -> raw`` with ``source`` a dataset modality (``rgb``: (H, W, 3)
@@ -109,17 +109,6 @@ def collate_samples(samples: Sequence[Sample]) -> Batch:
         sizes=[s.size for s in samples],
         scales=[s.scale for s in samples],
     )
-
-
-def load_dataset_index(root: Path) -> dict[str, Any]:
-    """Read ``root/annotations.json`` with one-line errors for a missing folder or file."""
-    # Imported here: the synth package is the format's writer; its reader is format-generic.
-    from adafuse.data.synth.dataset import load_annotations
-
-    root = Path(root)
-    if not root.is_dir():
-        raise AdafuseError(f"{root}: no such dataset folder")
-    return load_annotations(root / "annotations.json")
 
 
 class DetectionDataset(Dataset):

@@ -17,8 +17,9 @@ from torch import Tensor
 from torch.utils.data import Dataset
 
 from adafuse.core.errors import AdafuseError
+from adafuse.data.annotations import load_dataset_index
 from adafuse.data.flow import FlowSettings
-from adafuse.data.loader import DetectionDataset, RawCorruption, load_dataset_index
+from adafuse.data.loader import DetectionDataset, RawCorruption
 
 __all__ = ["MultiModalBatch", "MultiModalDataset", "MultiModalSample", "collate_multimodal",
            "stack_padded"]

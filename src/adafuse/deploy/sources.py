@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 
 from adafuse.core.errors import AdafuseError
-from adafuse.data.loader import load_dataset_index
+from adafuse.data.annotations import load_dataset_index
 from adafuse.data.real.problems import quiet_opencv
 
 __all__ = ["RGB_SUFFIXES", "FolderFrame", "FrameSource", "SensorFrame", "open_source",

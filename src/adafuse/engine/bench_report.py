@@ -278,7 +278,7 @@ def write_figures(result: Any, out: Path, *, log: Callable[[str], None] = print
     (``result``: a `BenchmarkResult`); returns (caption, path relative to ``out``)."""
     import json
 
-    from adafuse.data.loader import load_dataset_index
+    from adafuse.data.annotations import load_dataset_index
     from adafuse.engine.plots import plot_gate_timeline, plot_pr_curves, plot_qualitative_frames
 
     cfg = result.config

@@ -19,7 +19,8 @@ from typing import Any
 
 from adafuse.core.device import resolve_device
 from adafuse.core.errors import AdafuseError
-from adafuse.data.loader import RawCorruption, load_dataset_index
+from adafuse.data.annotations import condition_order, load_dataset_index
+from adafuse.data.loader import RawCorruption
 from adafuse.data.multimodal import MultiModalDataset, MultiModalSample
 from adafuse.detector import FusedDetector
 from adafuse.engine.experts_io import (
@@ -31,7 +32,6 @@ from adafuse.engine.experts_io import (
 )
 from adafuse.engine.fused_eval import detect_all
 from adafuse.engine.metrics import evaluate_by_condition, evaluate_by_size
-from adafuse.engine.train_expert import dataset_conditions
 from adafuse.engine.train_fusion import (
     build_fused_detector,
     flow_settings_for,
@@ -189,7 +189,7 @@ def evaluate_runs(
                          experts={m: r.model.to(dev) for m, r in named_experts.items()},
                          device=dev, present_fn=present if drops else None,
                          max_images=max_images, progress=progress)
-    conditions = dataset_conditions(dataset.parts[0])
+    conditions = condition_order(dataset.parts[0].images)
     height = dataset[0].size[0]
     report: dict[str, Any] = {
         "data": str(data), "split": split, "frames": len(next(iter(results.values())).frames),

@@ -32,10 +32,8 @@ AP over steps), ``tb/`` (TensorBoard, if installed).
 
 from __future__ import annotations
 
-import json
 import math
-import platform
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -45,10 +43,11 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 from adafuse.core.errors import AdafuseError
-from adafuse.core.files import tensor_digest, write_json
+from adafuse.core.files import read_json, tensor_digest, write_json
+from adafuse.data.annotations import condition_order, load_dataset_index
 from adafuse.data.augment import TrainAugmentation
 from adafuse.data.flow import FlowSettings
-from adafuse.data.loader import Batch, DetectionDataset, collate_samples, load_dataset_index
+from adafuse.data.loader import Batch, DetectionDataset, collate_samples
 from adafuse.data.modalities import get_modality
 from adafuse.detector import RegionPipeline
 from adafuse.engine.checkpoint import load_matching_weights, save_weights
@@ -57,11 +56,21 @@ from adafuse.engine.metrics import (
     APResult,
     ImageResult,
     evaluate_by_condition,
-    evaluate_by_size,
 )
 from adafuse.engine.plots import plot_training_curves
+from adafuse.engine.stages import (
+    RESUMABLE_KEYS,
+    LoopSettings,
+    SamplingSettings,
+    SolverSettings,
+    adamw_groups,
+    build_region_sampler,
+    check_run_folder,
+    check_settings,
+    resolved_config,
+    test_split_report,
+)
 from adafuse.engine.trainer import (
-    CHECKPOINT_NAME,
     StepOutput,
     Trainer,
     check_ranks_agree,
@@ -69,7 +78,7 @@ from adafuse.engine.trainer import (
 )
 from adafuse.models import ARCHITECTURES, FastRCNNExpert, build_expert, fast_rcnn_loss
 from adafuse.models.losses import FastRCNNLoss
-from adafuse.ops import RegionSampler, SlidingWindowProposals, geometric_heights
+from adafuse.ops import RegionSampler, SlidingWindowProposals, geometric_heights, sample_regions
 from adafuse.ops.proposals import DEFAULT_ASPECT_RATIOS, DEFAULT_STRIDE_FRACTION
 
 __all__ = [
@@ -121,17 +130,15 @@ RECIPES: dict[str, dict[str, Any]] = {
                 "weight_decay": 0.05, "lr_schedule": "cosine", "warmup_iters": 100,
                 "regions_per_image": 128, "first_conv_lr_mult": 1.0},
 }
-OPTIMIZERS = ("sgd", "adamw")
 LR_SCHEDULES = ("step", "cosine")
-# Settings that may change between a run and its --resume (they do not change the weights).
-_RESUMABLE_KEYS = {"iters", "val_every", "checkpoint_every", "log_every", "workers", "device",
-                   "test_eval", "max_eval_images", "progress"}
 
 
-@dataclass(frozen=True)
-class TrainExpertConfig:
+@dataclass(frozen=True, kw_only=True)
+class TrainExpertConfig(SolverSettings, SamplingSettings, LoopSettings):
     """The resolved settings of a stage-1 run (written to RUN_DIR/config.json and into every
-    checkpoint). Build it with `build_train_config`, which fills the architecture defaults."""
+    checkpoint): the expert's own below, and the solver, sampling and loop parts both stages
+    share (`adafuse.engine.stages`). Build it with `build_train_config`, which fills the
+    recipe's and the architecture's defaults."""
 
     data: str
     modality: str
@@ -141,25 +148,12 @@ class TrainExpertConfig:
     # recipes existed reads back as what it was; build_train_config starts from "default".
     recipe: str = "paper"
     iters: int = 2000
-    optimizer: str = "sgd"
-    lr: float = 0.001
-    momentum: float = 0.9  # SGD momentum, AdamW's beta1
     lr_schedule: str = "step"  # step: x lr_gamma every lr_step; cosine: to 0 at iters
     warmup_iters: int = 0  # linear warm-up from lr / 100
     weight_decay: float = 0.004
     lr_step: int = 60000
-    lr_gamma: float = 0.1
     first_conv_lr_mult: float = 1.0 / 64.0**2
-    seed: int = 0
-    device: str = "auto"
     scale: float = 1.0
-    images_per_batch: int = 2
-    regions_per_image: int = 64
-    fg_fraction: float = 0.25
-    val_every: int = 500
-    checkpoint_every: int = 500
-    log_every: int = 20
-    workers: int = 1
     flow_method: str = "auto"
     # Sliding windows for an image of height H: heights from proposal_min_height * H / 480 to
     # proposal_max_height * H / 480 (the defaults of adafuse.ops tuned for 640x480, scaled).
@@ -168,12 +162,6 @@ class TrainExpertConfig:
     proposal_height_step: float = 1.5
     proposal_aspect_ratios: tuple[float, ...] = DEFAULT_ASPECT_RATIOS
     proposal_stride_fraction: tuple[float, float] = DEFAULT_STRIDE_FRACTION
-    # Of each image's background regions, this fraction are the highest-scoring ones among
-    # hard_negative_pool random background windows (scored by the current model, no
-    # gradient); the rest are drawn uniformly. Uniform draws alone are nearly all small, easy
-    # windows, and the trained model's false positives were background at the smallest scale.
-    hard_negative_fraction: float = 0.5
-    hard_negative_pool: int = 512
     # Training augmentation (adafuse.data.augment.TrainAugmentation; 0 turns a part off).
     augment_flip: float = 0.5
     augment_hue_degrees: float = 20.0
@@ -184,9 +172,6 @@ class TrainExpertConfig:
     # fits by name and shape, e.g. to fine-tune a shipped or simulation-trained expert on
     # real data, or to start from converted ImageNet weights. None = from scratch (seeded).
     init_weights: str | None = None
-    test_eval: bool = True
-    max_eval_images: int | None = None
-    progress: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -219,30 +204,14 @@ def build_train_config(**settings: Any) -> TrainExpertConfig:
         cfg = TrainExpertConfig(**settings)
     except TypeError as exc:
         raise AdafuseError(f"bad training setting: {exc}") from None
-    checks = [
+    check_settings(cfg, [
         (cfg.iters >= 1, "--iters must be >= 1"),
-        (cfg.optimizer in OPTIMIZERS, f"--optimizer must be one of {', '.join(OPTIMIZERS)}"),
         (cfg.lr_schedule in LR_SCHEDULES,
          f"--lr-schedule must be one of {', '.join(LR_SCHEDULES)}"),
         (0 <= cfg.warmup_iters < cfg.iters, "--warmup-iters must be in [0, --iters)"),
-        (cfg.lr > 0, "--lr must be positive"),
-        (0 <= cfg.momentum < 1, "--momentum must be in [0, 1)"),
-        (cfg.weight_decay >= 0, "--weight-decay must be >= 0"),
-        (cfg.lr_step >= 1, "--lr-step must be >= 1"),
         (cfg.first_conv_lr_mult > 0, "--first-conv-lr-mult must be positive"),
-        (0 < cfg.lr_gamma <= 1, "--lr-gamma must be in (0, 1]"),
         (0 < cfg.scale <= 4, "--scale must be in (0, 4]"),
-        (cfg.images_per_batch >= 1, "--images-per-batch must be >= 1"),
-        (cfg.regions_per_image >= 1, "--regions-per-image must be >= 1"),
-        (cfg.val_every >= 0, "--val-every must be >= 0 (0 = only at the end)"),
-        (cfg.checkpoint_every >= 1, "--checkpoint-every must be >= 1"),
-        (cfg.workers >= 0, "--workers must be >= 0"),
-        (0 <= cfg.hard_negative_fraction <= 1, "--hard-negative-fraction must be in [0, 1]"),
-        (cfg.hard_negative_pool >= 1, "--hard-negative-pool must be >= 1"),
-    ]
-    for ok, message in checks:
-        if not ok:
-            raise AdafuseError(message)
+    ])
     try:
         training_augmentation(cfg)
     except ValueError as exc:
@@ -296,15 +265,12 @@ def training_step(
     targets: list[Tensor] = []
 
     def select_regions(feature_map: Tensor) -> list[Tensor]:
-        regions = []
-        for i, (boxes, ignore, size) in enumerate(
-            zip(batch.boxes, batch.ignore, batch.sizes, strict=True)
-        ):
-            def score(b: Tensor, i: int = i) -> Tensor:
-                return expert.score_regions(feature_map[i : i + 1], b.to(feature_map.device))
+        def score(i: int, b: Tensor) -> Tensor:
+            return expert.score_regions(feature_map[i : i + 1], b.to(feature_map.device))
 
-            s = sampler(proposals(size), boxes[~ignore], boxes[ignore], generator=generator,
-                        score_fn=score if sampler.hard_negative_fraction > 0 else None)
+        regions = []
+        for s in sample_regions(sampler, proposals, batch.boxes, batch.ignore, batch.sizes,
+                                generator=generator, score_fn=score):
             regions.append(s.boxes.to(device))
             labels.append(s.labels)
             targets.append(s.regression_targets)
@@ -370,14 +336,7 @@ def evaluate_expert(
     outdoors (`adafuse.engine.metrics.evaluate_by_condition`)."""
     results = detect_dataset(model, dataset, proposals, device, max_images, progress)
     return dict(evaluate_by_condition(results, iou_threshold,
-                                      conditions=dataset_conditions(dataset)))
-
-
-def dataset_conditions(dataset: DetectionDataset) -> list[str]:
-    """Condition labels present in ``dataset`` in a fixed order."""
-    present = {str(im.get("conditions", {}).get("label")) for im in dataset.images}
-    order = ["bright_indoor", "dark_indoor", "outdoor", "motion_blur"]
-    return [c for c in order if c in present] + sorted(present - set(order))
+                                      conditions=condition_order(dataset.images)))
 
 
 def format_ap_table(results: dict[str, APResult]) -> str:
@@ -415,14 +374,10 @@ def build_optimizer(model: FastRCNNExpert, cfg: TrainExpertConfig) -> torch.opti
     if cfg.optimizer == "sgd":
         return torch.optim.SGD(_param_groups(model, cfg), lr=cfg.lr, momentum=cfg.momentum)
     first, first_ids = _first_conv(model)
-    named = [(n, p) for n, p in model.named_parameters() if id(p) not in first_ids]
-    groups = [
-        {"params": list(first.parameters()), "lr": cfg.lr * cfg.first_conv_lr_mult,
-         "weight_decay": cfg.weight_decay},
-        {"params": [p for _, p in named if p.ndim > 1], "lr": cfg.lr,
-         "weight_decay": cfg.weight_decay},
-        {"params": [p for _, p in named if p.ndim <= 1], "lr": cfg.lr, "weight_decay": 0.0},
-    ]
+    rest = [(n, p) for n, p in model.named_parameters() if id(p) not in first_ids]
+    groups = [{"params": list(first.parameters()), "lr": cfg.lr * cfg.first_conv_lr_mult,
+               "weight_decay": cfg.weight_decay},
+              *adamw_groups(rest, cfg.weight_decay, lr=cfg.lr)]
     return torch.optim.AdamW(groups, lr=cfg.lr, betas=(cfg.momentum, 0.999))
 
 
@@ -476,14 +431,7 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
            world: int) -> TrainResult:
     run_dir = Path(cfg.out)
     main = rank == 0
-    ckpt_path = run_dir / CHECKPOINT_NAME
-    if resume and not ckpt_path.is_file():
-        raise AdafuseError(f"{ckpt_path}: no checkpoint to --resume from")
-    if not resume and ckpt_path.is_file():
-        raise AdafuseError(
-            f"{run_dir}: already holds a checkpoint; pass --resume to continue it or choose "
-            "another --out"
-        )
+    ckpt_path = check_run_folder(run_dir, resume=resume)
     data = load_dataset_index(Path(cfg.data))
     flow = FlowSettings(method=cfg.flow_method)
     augmentation = training_augmentation(cfg)
@@ -495,9 +443,8 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
     test_ds = (DetectionDataset(root=cfg.data, split="test", modality=cfg.modality,
                                 scale=cfg.scale, flow=flow, annotations=data)
                if cfg.test_eval else None)
-    resolved = {**cfg.to_dict(), "flow_method_resolved": train_ds.flow_settings.method,
-                "world_size": world, "device_resolved": str(device),
-                "torch": torch.__version__, "python": platform.python_version()}
+    resolved = resolved_config(cfg, device=device, world=world,
+                               flow_method_resolved=train_ds.flow_settings.method)
 
     # Same initial weights on every rank (DDP also broadcasts rank 0's at wrap time).
     torch.manual_seed(cfg.seed)
@@ -516,7 +463,7 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
     start = 0
     if resume:
         # A cosine schedule ends at --iters: changing it would change the weights.
-        resumable = _RESUMABLE_KEYS - ({"iters"} if cfg.lr_schedule == "cosine" else set())
+        resumable = RESUMABLE_KEYS - ({"iters"} if cfg.lr_schedule == "cosine" else set())
         ckpt = restore_checkpoint(ckpt_path, settings=cfg.to_dict(), resumable=resumable,
                                   path_keys={"data", "out", "init_weights"}, model=model,
                                   optimizer=optimizer, scheduler=scheduler, what="model")
@@ -529,10 +476,7 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
 
     sample_size = train_ds[0].size
     proposals = build_proposals(cfg, sample_size[0])
-    region_sampler = RegionSampler(regions_per_image=cfg.regions_per_image,
-                                   fg_fraction=cfg.fg_fraction,
-                                   hard_negative_fraction=cfg.hard_negative_fraction,
-                                   hard_negative_pool=cfg.hard_negative_pool)
+    region_sampler = build_region_sampler(cfg)
 
     def step_loss(net: nn.Module, batch: Batch, generator: torch.Generator) -> StepOutput:
         loss, n_fg, n_reg = training_step(net, batch, proposals, region_sampler, generator,
@@ -566,17 +510,9 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
         save_weights(run_dir / "model.safetensors", model.state_dict(), resolved)
         if test_ds is not None:
             dets = detect_dataset(model, test_ds, proposals, device, cfg.max_eval_images)
-            report: dict[str, Any] = {"step": step}
-            height = test_ds[0].size[0]
-            # IoU 0.6 is the paper's criterion; 0.4 is reported for comparison with older work.
-            for iou in (0.6, 0.4):
-                res = dict(evaluate_by_condition(dets, iou,
-                                                 conditions=dataset_conditions(test_ds)))
-                report[f"iou_{iou}"] = {k: v.as_dict() for k, v in res.items()}
-                report[f"by_size_iou_{iou}"] = {
-                    k: v.as_dict() for k, v in evaluate_by_size(dets, height, iou).items()}
-                if iou == 0.6:
-                    result.test = res
+            by_split, result.test = test_split_report(
+                dets, condition_order(test_ds.images), image_height=test_ds[0].size[0])
+            report: dict[str, Any] = {"step": step, **by_split}
             # The training frames themselves (evenly spaced, not augmented): the gap to the
             # test split tells under-fitting from a failure to transfer.
             train_plain = DetectionDataset(root=cfg.data, split="train", modality=cfg.modality,
@@ -598,12 +534,8 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
 
 def config_from_run(run_dir: str | Path, **overrides: Any) -> TrainExpertConfig:
     """The config saved in ``run_dir/config.json`` (e.g. to resume), with ``overrides``."""
-    path = Path(run_dir) / "config.json"
-    try:
-        saved = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise AdafuseError(f"{path}: cannot read the run config ({exc})") from None
-    known = {f for f in TrainExpertConfig.__dataclass_fields__}
+    saved = read_json(Path(run_dir) / "config.json", "run config")
+    known = {f.name for f in fields(TrainExpertConfig)}
     cfg = TrainExpertConfig(**{k: v for k, v in saved.items() if k in known})
     return replace(cfg, **overrides)
 

@@ -29,7 +29,6 @@ gate weight per modality).
 from __future__ import annotations
 
 import math
-import platform
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -41,8 +40,8 @@ from torch.utils.data import ConcatDataset, Dataset
 
 from adafuse.core.errors import AdafuseError
 from adafuse.core.files import tensor_digest, write_json
+from adafuse.data.annotations import condition_order, load_dataset_index
 from adafuse.data.flow import FlowSettings
-from adafuse.data.loader import load_dataset_index
 from adafuse.data.multimodal import MultiModalBatch, MultiModalDataset, collate_multimodal
 from adafuse.detector import FUSION_METHODS, FusedDetector, build_fusion_head, frame_context
 from adafuse.engine.checkpoint import save_weights
@@ -61,9 +60,19 @@ from adafuse.engine.stage2_cache import (
     ExpertMapCache,
     collate_cached,
 )
-from adafuse.engine.train_expert import dataset_conditions
+from adafuse.engine.stages import (
+    RESUMABLE_KEYS,
+    LoopSettings,
+    SamplingSettings,
+    SolverSettings,
+    adamw_groups,
+    build_region_sampler,
+    check_run_folder,
+    check_settings,
+    resolved_config,
+    test_split_report,
+)
 from adafuse.engine.trainer import (
-    CHECKPOINT_NAME,
     StepOutput,
     Trainer,
     TrainerResult,
@@ -77,9 +86,9 @@ from adafuse.fusion import (
     mixture_nll,
     run_fusion_head,
 )
-from adafuse.ops import RegionSampler, SlidingWindowProposals
+from adafuse.ops import RegionSampler, SlidingWindowProposals, sample_regions
 
-__all__ = ["LOG_FIELDS", "OPTIMIZERS", "TRAIN_SPLITS", "TrainFusionConfig", "TrainFusionResult",
+__all__ = ["LOG_FIELDS", "TRAIN_SPLITS", "TrainFusionConfig", "TrainFusionResult",
            "build_fusion_config", "build_fused_detector", "build_fusion_optimizer",
            "flow_settings_for", "frames_report", "fusion_training_step",
            "mean_weights_by_condition", "train_fusion"]
@@ -87,29 +96,22 @@ __all__ = ["LOG_FIELDS", "OPTIMIZERS", "TRAIN_SPLITS", "TrainFusionConfig", "Tra
 LOG_FIELDS = ("step", "epoch", "lr", "loss", "fg_fraction", "mean_gate_weights",
               "images_per_s", "val_ap")
 TRAIN_SPLITS = ("val", "train+val", "train")
-OPTIMIZERS = ("sgd", "adamw")
-_RESUMABLE_KEYS = {"iters", "val_every", "checkpoint_every", "log_every", "workers", "device",
-                   "progress", "test_eval", "max_eval_images"}
 
 
-@dataclass
-class TrainFusionConfig:
+@dataclass(frozen=True, kw_only=True)
+class TrainFusionConfig(SolverSettings, SamplingSettings, LoopSettings):
     """The resolved settings of a stage-2 run (written to RUN_DIR/config.json and into every
-    checkpoint). Build it with `build_fusion_config`."""
+    checkpoint): the fusion's own below, and the solver ("sgd", the paper's, or "adamw"),
+    sampling and loop parts both stages share (`adafuse.engine.stages`). Build it with
+    `build_fusion_config`."""
 
     data: str
     method: str
     experts: tuple[str, ...]
     out: str
     iters: int = 2500
-    # "sgd" (the paper's solver) or "adamw" (decoupled weight decay on weights, none on
-    # biases; ``momentum`` is its beta1).
-    optimizer: str = "sgd"
-    lr: float = 0.001
-    momentum: float = 0.9
     weight_decay: float = 0.0005
     lr_step: int = 100000
-    lr_gamma: float = 0.1
     relu_dropout: float = 0.1
     fc_dropout: float = 0.5
     sensor_dropout: float = 0.0
@@ -127,20 +129,6 @@ class TrainFusionConfig:
     # backbones' output maps only, which changes what is learned; adafuse.engine.stage2_cache
     # and docs/results.md, "The region pipeline").
     expert_cache: bool = False
-    seed: int = 0
-    device: str = "auto"
-    images_per_batch: int = 2
-    regions_per_image: int = 64
-    fg_fraction: float = 0.25
-    hard_negative_fraction: float = 0.5
-    hard_negative_pool: int = 512
-    val_every: int = 500
-    checkpoint_every: int = 500
-    log_every: int = 20
-    workers: int = 1
-    test_eval: bool = True
-    max_eval_images: int | None = None
-    progress: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -158,18 +146,11 @@ def build_fusion_config(**settings: Any) -> TrainFusionConfig:
         cfg = TrainFusionConfig(**settings)
     except TypeError as exc:
         raise AdafuseError(f"bad fusion setting: {exc}") from None
-    checks = [
+    check_settings(cfg, [
         (cfg.method in FUSION_METHODS,
          f"--method must be one of {', '.join(FUSION_METHODS)}, got {cfg.method!r}"),
         (len(cfg.experts) >= 2, f"--experts needs at least 2 expert runs, got {len(cfg.experts)}"),
         (cfg.iters >= (0 if cfg.method == "average" else 1), "--iters must be >= 1"),
-        (cfg.optimizer in OPTIMIZERS,
-         f"--optimizer must be one of {', '.join(OPTIMIZERS)}, got {cfg.optimizer!r}"),
-        (cfg.lr > 0, "--lr must be positive"),
-        (0 <= cfg.momentum < 1, "--momentum must be in [0, 1)"),
-        (cfg.weight_decay >= 0, "--weight-decay must be >= 0"),
-        (cfg.lr_step >= 1, "--lr-step must be >= 1"),
-        (0 < cfg.lr_gamma <= 1, "--lr-gamma must be in (0, 1]"),
         (0 <= cfg.relu_dropout < 1, "--relu-dropout must be in [0, 1)"),
         (0 <= cfg.fc_dropout < 1, "--fc-dropout must be in [0, 1)"),
         (0 <= cfg.sensor_dropout <= 1, "--sensor-dropout must be in [0, 1]"),
@@ -179,30 +160,18 @@ def build_fusion_config(**settings: Any) -> TrainFusionConfig:
          f"--gate-input must be one of {', '.join(GATE_INPUTS)}, got {cfg.gate_input!r}"),
         (cfg.gate_input == "regions" or cfg.method in ("mode", "switching"),
          f"--gate-input {cfg.gate_input} is for a gate (mode, switching), not {cfg.method}"),
-        (cfg.images_per_batch >= 1, "--images-per-batch must be >= 1"),
-        (cfg.regions_per_image >= 1, "--regions-per-image must be >= 1"),
-        (0 <= cfg.hard_negative_fraction <= 1, "--hard-negative-fraction must be in [0, 1]"),
-        (cfg.hard_negative_pool >= 1, "--hard-negative-pool must be >= 1"),
-        (cfg.val_every >= 0, "--val-every must be >= 0 (0 = only at the end)"),
-        (cfg.checkpoint_every >= 1, "--checkpoint-every must be >= 1"),
-        (cfg.workers >= 0, "--workers must be >= 0"),
-    ]
-    for ok, message in checks:
-        if not ok:
-            raise AdafuseError(message)
+    ])
     return cfg
 
 
 def build_fusion_optimizer(head: nn.Module, cfg: TrainFusionConfig) -> torch.optim.Optimizer:
     """SGD with momentum and L2 weight decay on every parameter (the paper's), or AdamW
     with decoupled weight decay on the weights and none on the biases."""
-    params = list(head.parameters())
     if cfg.optimizer == "sgd":
-        return torch.optim.SGD(params, lr=cfg.lr, momentum=cfg.momentum,
+        return torch.optim.SGD(list(head.parameters()), lr=cfg.lr, momentum=cfg.momentum,
                                weight_decay=cfg.weight_decay)
-    groups = [{"params": [p for p in params if p.ndim > 1], "weight_decay": cfg.weight_decay},
-              {"params": [p for p in params if p.ndim <= 1], "weight_decay": 0.0}]
-    return torch.optim.AdamW(groups, lr=cfg.lr, betas=(cfg.momentum, 0.999))
+    return torch.optim.AdamW(adamw_groups(head.named_parameters(), cfg.weight_decay),
+                             lr=cfg.lr, betas=(cfg.momentum, 0.999))
 
 
 def build_fused_detector(method: str, runs: list[ExpertRun], box_source: str = "gated",
@@ -258,20 +227,17 @@ def fusion_training_step(
         else:
             fmaps = [e.backbone(x.to(device, non_blocking=True))
                      for e, x in zip(experts, batch.images, strict=True)]
-        regions, labels, masks = [], [], []
-        for i, (boxes, ignore, size) in enumerate(
-            zip(batch.boxes, batch.ignore, batch.sizes, strict=True)
-        ):
-            def score(b: Tensor, i: int = i) -> Tensor:
-                b = b.to(device)
-                return torch.stack([e.score_regions(f[i : i + 1], b)
-                                    for e, f in zip(experts, fmaps, strict=True)]).mean(0)
+        def score(i: int, b: Tensor) -> Tensor:
+            b = b.to(device)
+            return torch.stack([e.score_regions(f[i : i + 1], b)
+                                for e, f in zip(experts, fmaps, strict=True)]).mean(0)
 
-            hard = sampler.hard_negative_fraction > 0
-            known = batch.window_scores[i] if isinstance(batch, CachedBatch) else None
-            s = sampler(proposals(size), boxes[~ignore], boxes[ignore], generator=generator,
-                        score_fn=score if hard and known is None else None,
-                        proposal_scores=known if hard else None)
+        regions, labels, masks = [], [], []
+        # Image by image: the sensor dropout draws below come between the images' samples.
+        for s in sample_regions(
+                sampler, proposals, batch.boxes, batch.ignore, batch.sizes, generator=generator,
+                score_fn=score,
+                window_scores=batch.window_scores if isinstance(batch, CachedBatch) else None):
             regions.append(s.boxes.to(device))
             labels.append(s.labels)
             present = torch.ones(m, dtype=torch.bool)
@@ -341,12 +307,7 @@ def _train(cfg: TrainFusionConfig, resume: bool, device: torch.device, rank: int
            world: int) -> TrainFusionResult:
     run_dir = Path(cfg.out)
     main = rank == 0
-    ckpt_path = run_dir / CHECKPOINT_NAME
-    if resume and not ckpt_path.is_file():
-        raise AdafuseError(f"{ckpt_path}: no checkpoint to --resume from")
-    if not resume and (ckpt_path.is_file() or (run_dir / "model.safetensors").is_file()):
-        raise AdafuseError(f"{run_dir}: already holds a run; pass --resume to continue it or "
-                           "choose another --out")
+    ckpt_path = check_run_folder(run_dir, resume=resume)
     runs = [load_expert_run(r) for r in cfg.experts]
     detector = build_fused_detector(cfg.method, runs, cfg.box_source,
                                     gate_input=cfg.gate_input)
@@ -367,10 +328,9 @@ def _train(cfg: TrainFusionConfig, resume: bool, device: torch.device, rank: int
     test_ds = (MultiModalDataset(root=cfg.data, split="test", modalities=mods, scale=scale,
                                  flow=flow, annotations=data) if cfg.test_eval else None)
     proposals = shared_proposals(runs, val_ds[0].size[0])
-    resolved = {**cfg.to_dict(), "modalities": mods, "arch": runs[0].config.arch,
-                "expert_weights_sha256": [r.weights_sha256 for r in runs],
-                "world_size": world, "device_resolved": str(device),
-                "torch": torch.__version__, "python": platform.python_version()}
+    resolved = resolved_config(cfg, device=device, world=world, modalities=mods,
+                               arch=runs[0].config.arch,
+                               expert_weights_sha256=[r.weights_sha256 for r in runs])
 
     head = detector.fusion_head
     torch.manual_seed(cfg.seed)
@@ -384,7 +344,7 @@ def _train(cfg: TrainFusionConfig, resume: bool, device: torch.device, rank: int
                                                  gamma=cfg.lr_gamma) if optimizer else None)
     start = 0
     if resume:
-        start = restore_checkpoint(ckpt_path, settings=cfg.to_dict(), resumable=_RESUMABLE_KEYS,
+        start = restore_checkpoint(ckpt_path, settings=cfg.to_dict(), resumable=RESUMABLE_KEYS,
                                    path_keys={"data", "out", "experts"}, model=head,
                                    optimizer=optimizer, scheduler=scheduler,
                                    what="fusion head").step
@@ -411,12 +371,10 @@ def _train(cfg: TrainFusionConfig, resume: bool, device: torch.device, rank: int
         if test_ds is not None:
             res = detect_all(test_ds, proposals, fused={cfg.method: detector}, device=device,
                              max_images=cfg.max_eval_images, progress=cfg.progress)[cfg.method]
+            by_split, _ = test_split_report(res.image_results(),
+                                            condition_order(test_ds.parts[0].images))
             report: dict[str, Any] = {"step": result.step, "method": cfg.method,
-                                      "modalities": mods}
-            for iou in (0.6, 0.4):
-                by = evaluate_by_condition(res.image_results(), iou,
-                                           conditions=dataset_conditions(test_ds.parts[0]))
-                report[f"iou_{iou}"] = {k: v.as_dict() for k, v in by.items()}
+                                      "modalities": mods, **by_split}
             if cfg.method != "late":  # late fusion has no per-expert weights
                 report["mean_frame_weights_by_condition"] = mean_weights_by_condition(res)
             result.test = report
@@ -449,9 +407,7 @@ def _train_head(cfg: TrainFusionConfig, detector: FusedDetector,
                 resolved: dict[str, Any]) -> TrainerResult:
     """The fusion head's steps from ``start`` to ``cfg.iters`` through `Trainer`: the frozen
     experts run in train mode (stage-2 dropout), the log adds the mean gate weights."""
-    sampler = RegionSampler(regions_per_image=cfg.regions_per_image, fg_fraction=cfg.fg_fraction,
-                            hard_negative_fraction=cfg.hard_negative_fraction,
-                            hard_negative_pool=cfg.hard_negative_pool)
+    sampler = build_region_sampler(cfg)
     loop_cfg, collate = cfg, collate_multimodal
     if cfg.expert_cache:
         train_ds = ExpertMapCache(dataset=train_ds, experts=list(detector.experts),

@@ -12,7 +12,15 @@ from .proposals import (
     geometric_heights,
     proposal_recall,
 )
-from .sampling import BACKGROUND, IGNORE, PERSON, RegionSampler, SampledRegions, label_regions
+from .sampling import (
+    BACKGROUND,
+    IGNORE,
+    PERSON,
+    RegionSampler,
+    SampledRegions,
+    label_regions,
+    sample_regions,
+)
 
 __all__ = [
     "BACKGROUND",
@@ -29,6 +37,7 @@ __all__ = [
     "clip_boxes",
     "geometric_heights",
     "label_regions",
+    "sample_regions",
     "postprocess_detections",
     "proposal_recall",
 ]

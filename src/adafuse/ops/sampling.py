@@ -5,7 +5,7 @@ Boxes are (N, 4) float ``(x1, y1, x2, y2)`` pixels. Labels: 1 = person, 0 = back
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -14,7 +14,8 @@ from torchvision.ops import box_iou
 
 from .boxes import BoxCoder
 
-__all__ = ["RegionSampler", "SampledRegions", "label_regions", "IGNORE", "BACKGROUND", "PERSON"]
+__all__ = ["RegionSampler", "SampledRegions", "label_regions", "sample_regions", "IGNORE",
+           "BACKGROUND", "PERSON"]
 
 BACKGROUND = 0
 PERSON = 1
@@ -252,6 +253,44 @@ class RegionSampler:
             regression_targets=targets,
             max_iou=max_iou[keep],
         )
+
+
+def sample_regions(
+    sampler: RegionSampler,
+    proposals: Callable[[tuple[int, int]], Tensor],
+    boxes: Sequence[Tensor],
+    ignore: Sequence[Tensor],
+    sizes: Sequence[tuple[int, int]],
+    *,
+    generator: torch.Generator | None,
+    score_fn: Callable[[int, Tensor], Tensor] | None = None,
+    window_scores: Sequence[Tensor | None] | None = None,
+) -> Iterator[SampledRegions]:
+    """The regions of each image of a batch, in image order: ``sampler`` on the sliding
+    windows of its size, its labelled people as ground truth and its ignored people excluded.
+
+    Args:
+        proposals: image size (H, W) -> (N, 4) windows.
+        boxes: per image (P_i, 4) people boxes, (x1, y1, x2, y2) pixels; ignore: (P_i,) bool.
+        sizes: per image its unpadded (H, W).
+        score_fn: (image index, (K, 4) boxes) -> (K,) person scores, for hard negatives.
+        window_scores: per image the (N,) scores of its windows computed beforehand (used
+            instead of ``score_fn`` where given).
+
+    Scores are asked for only when the sampler mines hard negatives. A generator: image i is
+    sampled when the caller takes it, so draws the caller makes between images from the same
+    ``generator`` keep their place in its sequence.
+    """
+    hard = sampler.hard_negative_fraction > 0
+    for i, (b, ig, size) in enumerate(zip(boxes, ignore, sizes, strict=True)):
+        known = window_scores[i] if window_scores is not None and hard else None
+
+        def score(regions: Tensor, i: int = i) -> Tensor:
+            return score_fn(i, regions)
+
+        yield sampler(proposals(size), b[~ig], b[ig], generator=generator,
+                      score_fn=score if hard and known is None and score_fn else None,
+                      proposal_scores=known)
 
 
 def _choose(indices: Tensor, k: int, generator: torch.Generator | None) -> Tensor:

@@ -30,6 +30,8 @@ import numpy as np
 from tqdm import tqdm
 
 from adafuse.core.errors import AdafuseError
+from adafuse.data.annotations import SIM_GENERATOR, load_annotations
+from adafuse.data.encoders import depth_to_jet, thermal_to_8bit
 from adafuse.data.real import inoutdoor, kaist, llvip, own_data, rgbd_people
 from adafuse.data.real.problems import (
     BadInputError,
@@ -41,6 +43,7 @@ from adafuse.data.real.problems import (
     read_grey,
 )
 from adafuse.data.real.writer import Frame
+from adafuse.data.synth.statistics import format_statistics
 
 __all__ = ["KINDS", "CheckReport", "check_dataset", "detect_kind", "write_preview"]
 
@@ -398,15 +401,11 @@ def _check_required_splits(report: CheckReport, where: Path) -> None:
 
 def _check_adafuse(path: Path, report: CheckReport, problems: ProblemLog, decode: bool,
                    progress: bool) -> None:
-    from adafuse.data.synth.dataset import GENERATOR_NAME, load_annotations
-
     ann_path = path / "annotations.json"
     data = load_annotations(ann_path)
     info = data.get("info") if isinstance(data.get("info"), dict) else {}
     report.description = str(info.get("description", ""))
-    if info.get("generator") == GENERATOR_NAME:
-        from adafuse.data.synth.statistics import format_statistics
-
+    if info.get("generator") == SIM_GENERATOR:
         report.remarks.extend(format_statistics(data).splitlines())
     listed = data.get("modalities")
     if not isinstance(listed, dict) or not listed:
@@ -527,9 +526,6 @@ def write_preview(path: str | Path, out: str | Path, *, frames: int = 6,
     (where there is depth) and thermal grey (where there is thermal), counted people green,
     ignored orange. For checking rotations and
     box alignment by eye."""
-    from adafuse.data.encoders import depth_to_jet, thermal_to_8bit
-    from adafuse.data.synth.dataset import load_annotations
-
     root = Path(path)
     data = load_annotations(root / "annotations.json")
     if not data["images"]:

@@ -32,12 +32,12 @@ import numpy as np
 from tqdm import tqdm
 
 from adafuse.core.errors import AdafuseError
+from adafuse.data.annotations import FORMAT_VERSION
 from adafuse.data.real.geometry import Box, xyxy_to_xywh
 from adafuse.data.real.problems import BadInputError, ProblemLog
 
 __all__ = [
     "CONFIG_NAME",
-    "FORMAT_VERSION",
     "ConversionSummary",
     "DatasetWriter",
     "Frame",
@@ -49,7 +49,6 @@ __all__ = [
 ]
 
 CONFIG_NAME = "convert_config.json"
-FORMAT_VERSION = 1
 UNKNOWN_CONDITION = "unknown"
 _PNG = [cv2.IMWRITE_PNG_COMPRESSION, 3]
 

@@ -28,15 +28,14 @@ import cv2
 from tqdm import tqdm
 
 from adafuse.core.errors import AdafuseError
+from adafuse.data.annotations import FORMAT_VERSION, SIM_GENERATOR, load_annotations
+from adafuse.data.synth.contact_sheet import write_contact_sheet
 from adafuse.data.synth.frames import CONDITIONS, GroundTruthPolicy, generate_frames
 from adafuse.data.synth.geometry import Intrinsics
 from adafuse.data.synth.sequences import FPS, PRESETS, SPLITS, SequenceSpec, sequence_specs
+from adafuse.data.synth.statistics import format_statistics, write_people_figure
 
-GENERATOR_NAME = "adafuse.synth"
 DATASET_NAME = "InOutDoor-Sim"
-# 2: many worlds (one per sequence, names like train03), people where the robot meets them,
-# the reasonable-protocol counting policy, sensors that hit their limits in the dark and sun.
-FORMAT_VERSION = 2
 # Fast zlib, run-length matching and the "sub" filter only: on noisy sensor frames this
 # encodes in about 60% of the time of libpng's adaptive filters for 5% larger files.
 _PNG = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
@@ -203,15 +202,12 @@ def generate_dataset(out: str | Path, cfg: SynthConfig, overwrite: bool = False,
         _write_annotations(staging, cfg)
         shutil.rmtree(staging / "_records")
         (staging / "synth_config.json").write_text(
-            json.dumps({"generator": GENERATOR_NAME, "format_version": FORMAT_VERSION,
+            json.dumps({"generator": SIM_GENERATOR, "format_version": FORMAT_VERSION,
                         **cfg_dict}, indent=2) + "\n")
         if contact_sheet:
-            from adafuse.data.contact_sheet import write_contact_sheet
-            from adafuse.data.synth.statistics import write_people_figure
-
-            write_contact_sheet(staging / "annotations.json", staging / "contact_sheet.png")
-            write_people_figure(load_annotations(staging / "annotations.json"),
-                                staging / "people.png")
+            written = load_annotations(staging / "annotations.json")
+            write_contact_sheet(written, staging, staging / "contact_sheet.png")
+            write_people_figure(written, staging / "people.png")
         if out.exists():
             shutil.rmtree(out)
         staging.rename(out)
@@ -242,7 +238,7 @@ def _write_annotations(root: Path, cfg: SynthConfig) -> None:
         splits[spec.split].append(spec.name)
     header = {
         "info": {"description": f"{DATASET_NAME}: synthetic changing-conditions RGB-D people",
-                 "version": FORMAT_VERSION, "generator": GENERATOR_NAME, "seed": cfg.seed,
+                 "version": FORMAT_VERSION, "generator": SIM_GENERATOR, "seed": cfg.seed,
                  "preset": cfg.preset, "capture_fps": FPS,
                  "frame_steps": dict(zip([s.name for s in specs], cfg.frame_steps,
                                          strict=True)),
@@ -296,32 +292,8 @@ def _write_annotations(root: Path, cfg: SynthConfig) -> None:
         out.write("]}\n")
 
 
-def load_annotations(path: str | Path) -> dict:
-    """Read annotations.json with a clear error for a missing or malformed file."""
-    path = Path(path)
-    if not path.is_file():
-        raise AdafuseError(f"{path}: no such annotations file")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise AdafuseError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
-    for key in ("images", "annotations", "categories"):
-        if key not in data:
-            raise AdafuseError(f"{path}: missing the COCO key {key!r}")
-    info = data.get("info") or {}
-    if info.get("generator") == GENERATOR_NAME and info.get("version") != FORMAT_VERSION:
-        raise AdafuseError(
-            f"{path}: an InOutDoor-Sim dataset of format version {info.get('version')!r}; this "
-            f"adafuse reads version {FORMAT_VERSION} (many worlds, the reasonable counting "
-            f"policy). Regenerate it: adafuse synth --out {path.parent} --overwrite "
-            f"--preset {info.get('preset', 'default')} --seed {info.get('seed', 0)}")
-    return data
-
-
 def summarize(data: dict) -> str:
     """A few lines describing a dataset: frames and counted people per split and condition."""
-    from adafuse.data.synth.statistics import format_statistics
-
     n_people = len(data["annotations"])
     n_ignored = sum(1 for a in data["annotations"] if a.get("ignore"))
     return (f"{len(data['images'])} frames, {n_people} people boxes ({n_ignored} ignored)\n"

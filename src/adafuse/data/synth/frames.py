@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from adafuse.data.annotations import SIM_CONDITIONS
 from adafuse.data.synth.geometry import Intrinsics, Pose, RayGrid, camera_rotation
 from adafuse.data.synth.render import ZONE_INDOOR, GeometryBuffers, render
 from adafuse.data.synth.sensors import (
@@ -22,7 +23,7 @@ from adafuse.data.synth.sequences import FPS, SequenceSpec, Trajectory
 from adafuse.data.synth.world import World, build_world
 
 CAMERA_HEIGHT_M = 1.0
-CONDITIONS = ("bright_indoor", "dark_indoor", "outdoor", "motion_blur")
+CONDITIONS = SIM_CONDITIONS
 
 
 @dataclass(frozen=True)

@@ -8,12 +8,12 @@ from __future__ import annotations
 
 from collections import defaultdict
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 
 from adafuse.data.encoders import depth_to_jet
-from adafuse.data.synth.dataset import load_annotations
 from adafuse.data.synth.frames import CONDITIONS
 
 COUNTED = (60, 220, 60)
@@ -40,16 +40,16 @@ def _label(img: np.ndarray, text: str) -> None:
                 cv2.LINE_AA)
 
 
-def write_contact_sheet(annotations: str | Path, out: str | Path, per_condition: int = 3,
-                        thumb_width: int = 320) -> Path:
-    """Write a PNG grid: one row per condition label, ``per_condition`` RGB|depth pairs each.
+def write_contact_sheet(data: dict[str, Any], root: str | Path, out: str | Path, *,
+                        per_condition: int = 3, thumb_width: int = 320) -> Path:
+    """Write a PNG grid of the InOutDoor-Sim dataset ``data`` (its annotations.json, read)
+    whose files lie under ``root``: one row per condition label, ``per_condition`` RGB|depth
+    pairs each.
 
     Frames are picked evenly through each condition's frames, preferring the test split so the
     sheet shows what the methods are evaluated on.
     """
-    annotations = Path(annotations)
-    root = annotations.parent
-    data = load_annotations(annotations)
+    root = Path(root)
     by_image = defaultdict(list)
     for a in data["annotations"]:
         by_image[a["image_id"]].append(a)
