@@ -14,9 +14,7 @@ import pytest
 
 from adafuse.cli import main as cli_main
 from adafuse.core.errors import AdafuseError
-from adafuse.data.real.own_data import OwnDataOptions, load_own_frame, scan_own
-from adafuse.data.real.problems import ProblemLog
-from adafuse.data.real.rosbag import (
+from adafuse.data.real.bags import (
     Bag,
     CameraModel,
     DepthRegistration,
@@ -26,6 +24,8 @@ from adafuse.data.real.rosbag import (
     open_recording,
     pair_stamps,
 )
+from adafuse.data.real.own_data import OwnDataOptions, load_own_frame, scan_own
+from adafuse.data.real.problems import ProblemLog
 from rosbag_fixtures import (
     DEPTH_OFFSET_NS,
     DEPTH_TOPIC,
@@ -322,10 +322,10 @@ def test_unsupported_encoding_out_of_order_and_no_pairs_are_refused(tmp_path, ca
 
 
 def test_an_error_midway_leaves_nothing_in_dst(recordings, tmp_path, monkeypatch):
-    import adafuse.data.real.rosbag as rosbag
+    import adafuse.data.real.bags.recording as recording
 
     calls = {"n": 0}
-    real = rosbag.decode_depth
+    real = recording.decode_depth
 
     def failing(msg, *, where):
         calls["n"] += 1
@@ -333,7 +333,7 @@ def test_an_error_midway_leaves_nothing_in_dst(recordings, tmp_path, monkeypatch
             raise AdafuseError(f"{where}: broken")
         return real(msg, where=where)
 
-    monkeypatch.setattr(rosbag, "decode_depth", failing)
+    monkeypatch.setattr(recording, "decode_depth", failing)
     with pytest.raises(AdafuseError, match="message 2: broken"):
         convert_bag(recordings["mcap"].path, tmp_path / "half", progress=False)
     assert list(tmp_path.iterdir()) == []

@@ -39,8 +39,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from adafuse.core.errors import AdafuseError
+    from adafuse.data.real.bags import check_bag, is_bag
     from adafuse.data.real.check import check_dataset, write_preview
-    from adafuse.data.real.rosbag import check_bag, is_bag
 
     if is_bag(args.dir):  # a robot recording: topics, rates, pairing (docs/deployment.md)
         bag_report = check_bag(args.dir, rgb_topic=args.rgb_topic, depth_topic=args.depth_topic,

@@ -174,7 +174,7 @@ def _warn(message: str) -> None:
 
 
 def _run_bag(args: argparse.Namespace) -> int:
-    from adafuse.data.real.rosbag import convert_bag
+    from adafuse.data.real.bags import convert_bag
 
     summary = convert_bag(args.src, args.dst, rgb_topic=args.rgb_topic,
                           depth_topic=args.depth_topic, tolerance_s=args.pair_tolerance,

@@ -89,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
     detector = Detector.load(args.model, device=args.device,
                              score_threshold=args.score_threshold, fast=not args.reference,
                              color_order="bgr")
-    from adafuse.data.real.rosbag import is_bag
+    from adafuse.data.real.bags import is_bag
 
     recording = None
     if args.out_bag and Path(args.out_bag).exists():

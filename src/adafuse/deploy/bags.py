@@ -1,7 +1,7 @@
 """``adafuse detect`` on a robot recording: a bag as a `FrameSource`, and the detections
 written back as a ROS 2 bag.
 
-Input: `open_bag_source` opens a ROS 1 or ROS 2 bag with `adafuse.data.real.rosbag`
+Input: `open_bag_source` opens a ROS 1 or ROS 2 bag with `adafuse.data.real.bags`
 (topics, pairing by header stamp, decoding, depth registration) and gives its frames as
 `BagFrame` s, which `adafuse.deploy.run.detect_to_folder` processes like a folder's: a frame
 whose partner message is missing runs with that sensor missing, a message that cannot be
@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from adafuse.core.errors import AdafuseError
-from adafuse.data.real.rosbag import DEFAULT_TOLERANCE_S, FrameRef, Recording, open_recording
+from adafuse.data.real.bags import DEFAULT_TOLERANCE_S, FrameRef, Recording, open_recording
 from adafuse.deploy.sources import SENSORS, FolderFrame, FrameSource, SensorFrame
 
 __all__ = ["DETECTIONS_TOPIC", "GATE_TOPIC", "GATE_WEIGHTS_MSG", "MESSAGE_DEFINITIONS",
@@ -121,7 +121,7 @@ def open_bag_source(path: str | Path, *, rgb_topic: str | None = None,
                     progress: bool = True, warn: Any = None
                     ) -> tuple[FrameSource, Recording]:
     """A bag's frames for `adafuse.deploy.run.detect_to_folder`, and the open `Recording`
-    (close it after the run). Arguments as `adafuse.data.real.rosbag.open_recording`."""
+    (close it after the run). Arguments as `adafuse.data.real.bags.open_recording`."""
     rec = open_recording(path, rgb_topic=rgb_topic, depth_topic=depth_topic,
                          tolerance_s=tolerance_s, rgb_info_topic=rgb_info_topic,
                          depth_info_topic=depth_info_topic, progress=progress, warn=warn)
