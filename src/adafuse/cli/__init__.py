@@ -1,7 +1,13 @@
 """The ``adafuse`` command line: the only place that parses arguments.
 
 Each subcommand is one module of this package with ``add_parser(sub)`` (its arguments) and
-``run(args) -> int`` (set as the parser's ``func``); `COMMANDS` lists them in help order.
+``run(args) -> int`` (set as the parser's ``func``); `COMMANDS` lists them in help order. A
+subcommand's module docstring is its help: the first paragraph its line in ``adafuse --help``,
+the rest its description (`common.add_command`).
+
+The subcommand modules import the library (torch, the models, the engine) inside ``run`` and
+``add_parser``, not at the top: ``adafuse --help`` and a mistyped option then answer in a
+fraction of a second instead of after the seconds torch takes to import.
 """
 
 from __future__ import annotations

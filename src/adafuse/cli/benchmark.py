@@ -1,11 +1,20 @@
-"""``adafuse benchmark``: every expert and fusion of the paper's Table III, trained (or
-reused), evaluated and reported."""
+"""train (or reuse) every expert and fusion, evaluate all on the test split, write the paper's
+tables and figures
+
+For each seed and architecture: one expert per modality; for RGB-D and RGB-D-OF (the prefixes of
+--modalities) channel fusion, MoDE, late fusion and average, and switching (the MoDE gate used
+hard). Runs train in parallel processes (--jobs); a run folder holding a finished run with the
+same settings is reused, one with a checkpoint is resumed. Then one evaluation pass per seed and
+architecture on the test split, and OUT/results.md (Table III: AP/recall and EER at IoU 0.6 and
+0.4; AP per condition; MoDE's gate weights), results.json, results.csv, figures/
+(precision-recall curves, gate timeline, qualitative frames) and index.html.
+"""
 
 from __future__ import annotations
 
 import argparse
 
-from .common import HelpFormatter, non_negative_int, positive_float, positive_int
+from .common import add_command, non_negative_int, positive_float, positive_int
 
 
 def comma_list(text: str) -> tuple[str, ...]:
@@ -23,20 +32,7 @@ def given_expert(text: str) -> tuple[str, str]:
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "benchmark",
-        help="train (or reuse) every expert and fusion, evaluate all on the test split, "
-        "write the paper's tables and figures",
-        description="For each seed and architecture: one expert per modality; for RGB-D and "
-        "RGB-D-OF (the prefixes of --modalities) channel fusion, MoDE, late fusion and "
-        "average, and switching (the MoDE gate used hard). Runs train in parallel processes "
-        "(--jobs); a run folder holding a finished run with the same settings is reused, one "
-        "with a checkpoint is resumed. Then one evaluation pass per seed and architecture on "
-        "the test split, and OUT/results.md (Table III: AP/recall and EER at IoU 0.6 and 0.4; "
-        "AP per condition; MoDE's gate weights), results.json, results.csv, figures/ "
-        "(precision-recall curves, gate timeline, qualitative frames) and index.html.",
-        formatter_class=HelpFormatter,
-    )
+    p = add_command(sub, "benchmark", __doc__)
     p.add_argument("--data", required=True, help="dataset folder holding annotations.json")
     p.add_argument("--out", required=True, metavar="DIR",
                    help="benchmark folder (runs/, eval/, the report)")

@@ -1,26 +1,23 @@
-"""``adafuse check-data``: validate a dataset folder and print a summary."""
+"""validate a dataset folder (adafuse format, InOutDoor, RGB-D People, KAIST, LLVIP, own data) and
+print a summary
+
+Validate a dataset folder and print frames, people, ignored people, modalities, image sizes,
+splits and every problem found (file and line). Checks a converted or synthetic dataset, or a
+source folder before conversion (read with the converter's default settings, nothing written).
+Exit status 0: no problems, 1: problems found, 2: the folder cannot be checked.
+"""
 
 from __future__ import annotations
 
 import argparse
 
-from .common import HelpFormatter, add_bag_options, positive_int
+from .common import add_bag_options, add_command, positive_int
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from adafuse.data.real.check import KINDS
 
-    p = sub.add_parser(
-        "check-data",
-        help="validate a dataset folder (adafuse format, InOutDoor, RGB-D People, KAIST, "
-        "LLVIP, own data) and print a summary",
-        description="Validate a dataset folder and print frames, people, ignored people, "
-        "modalities, image sizes, splits and every problem found (file and line). Checks a "
-        "converted or synthetic dataset, or a source folder before conversion (read with the "
-        "converter's default settings, nothing written). Exit status 0: no problems, 1: "
-        "problems found, 2: the folder cannot be checked.",
-        formatter_class=HelpFormatter,
-    )
+    p = add_command(sub, "check-data", __doc__)
     p.add_argument("dir", metavar="DIR",
                    help="the dataset folder, or a bag (.bag, .db3, .mcap, ROS 2 bag folder)")
     p.add_argument("--kind", default="auto", choices=list(KINDS),

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-__all__ = ["HelpFormatter", "add_bag_options", "add_run_options", "non_negative_int",
+__all__ = ["HelpFormatter", "add_bag_options", "add_command", "add_run_options", "non_negative_int",
            "positive_float", "positive_int"]
 
 
@@ -46,6 +46,16 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         if action.default is None or action.default is False or "default" in (action.help or ""):
             return action.help
         return super()._get_help_string(action)
+
+
+def add_command(sub: argparse._SubParsersAction, name: str, doc: str | None
+                ) -> argparse.ArgumentParser:
+    """The subcommand ``name`` documented by its module's docstring ``doc``: the first
+    paragraph is its line in ``adafuse --help``, the rest its ``--help`` description."""
+    summary, _, description = (doc or "").strip().partition("\n\n")
+    return sub.add_parser(name, help=" ".join(summary.split()),
+                          description=" ".join(description.split()) or None,
+                          formatter_class=HelpFormatter)
 
 
 def add_run_options(p: argparse.ArgumentParser) -> None:

@@ -1,11 +1,24 @@
-"""``adafuse convert``: real datasets into the project's dataset format."""
+"""convert a real dataset (InOutDoor, RGB-D People, KAIST, LLVIP, your own) into the project's
+dataset format
+
+Convert a downloaded real dataset into the format adafuse synth writes (annotations.json, rgb/,
+depth/ PNGs), so that training and evaluation run on it unchanged. The dataset is written to a
+hidden folder beside DST and renamed at the end. See docs/datasets.md.
+"""
 
 from __future__ import annotations
 
 import argparse
 import sys
 
-from .common import HelpFormatter, add_bag_options, non_negative_int, positive_float, positive_int
+from .common import (
+    HelpFormatter,
+    add_bag_options,
+    add_command,
+    non_negative_int,
+    positive_float,
+    positive_int,
+)
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -20,16 +33,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "convert",
-        help="convert a real dataset (InOutDoor, RGB-D People, KAIST, LLVIP, your own) into "
-        "the project's dataset format",
-        description="Convert a downloaded real dataset into the format adafuse synth writes "
-        "(annotations.json, rgb/, depth/ PNGs), so that training and evaluation run on it "
-        "unchanged. The dataset is written to a hidden folder beside DST and renamed at the "
-        "end. See docs/datasets.md.",
-        formatter_class=HelpFormatter,
-    )
+    p = add_command(sub, "convert", __doc__)
     kinds = p.add_subparsers(dest="dataset", metavar="DATASET", required=True)
 
     io = kinds.add_parser(

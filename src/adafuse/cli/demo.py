@@ -1,10 +1,21 @@
-"""``adafuse demo``: dataset, every method, evaluation and report in one command."""
+"""the paper's experiment on InOutDoor-Sim: MoDE and every baseline on the shipped experts (or
+everything from scratch), evaluated, with a report
+
+By default: generate InOutDoor-Sim's default preset (the shipped models' data) into
+OUT/inoutdoor-sim, take the shipped RGB, depth and RGB-D channel-fusion experts as they are,
+train stage 2 here (MoDE and late fusion on the val split; average and switching need no
+training), evaluate every method on the test split and write OUT/benchmark/index.html with the
+tables and figures. With --from-scratch: a smaller InOutDoor-Sim and every expert (RGB, depth,
+flow), channel fusion and fusion for RGB-D and RGB-D-OF trained here with short schedules.
+Running it again reuses
+what is already there.
+"""
 
 from __future__ import annotations
 
 import argparse
 
-from .common import HelpFormatter, non_negative_int, positive_int
+from .common import add_command, non_negative_int, positive_int
 
 
 def _describe(size) -> str:
@@ -22,20 +33,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     from adafuse.engine.demo import DEMO_SIZES
 
     sizes = "; ".join(f"{k}: {_describe(s)}" for k, s in DEMO_SIZES.items())
-    p = sub.add_parser(
-        "demo",
-        help="the paper's experiment on InOutDoor-Sim: MoDE and every baseline on the "
-        "shipped experts (or everything from scratch), evaluated, with a report",
-        description="By default: generate InOutDoor-Sim's default preset (the shipped "
-        "models' data) into OUT/inoutdoor-sim, take the shipped RGB, depth and RGB-D "
-        "channel-fusion experts as they are, train stage 2 here (MoDE and late fusion on "
-        "the val split; average and switching need no training), evaluate every method on "
-        "the test split and write OUT/benchmark/index.html with the tables and figures. "
-        "With --from-scratch: a smaller InOutDoor-Sim and every expert (RGB, depth, flow), "
-        "channel fusion and fusion for RGB-D and RGB-D-OF trained here with short "
-        f"schedules. Variants: {sizes}. Running it again reuses what is already there.",
-        formatter_class=HelpFormatter,
-    )
+    p = add_command(sub, "demo", __doc__)
+    # The variants are read from the engine's table, so that the help cannot drift from it.
+    p.description = p.description.replace("Running it again",
+                                          f"Variants: {sizes}. Running it again")
     p.add_argument("--out", default=None,
                    help="output folder (default: demo, demo-quick, demo-scratch or "
                    "demo-scratch-quick)")

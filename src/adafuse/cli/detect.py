@@ -1,29 +1,25 @@
-"""``adafuse detect``: run a trained or shipped model over a dataset split or image folder."""
+"""detect people with a shipped or trained model; COCO results, frames, video
+
+Run a model over the frames of a dataset folder (annotations.json; one split) or a plain folder
+(DIR/rgb/NAME.png and DIR/depth/NAME.png, 16-bit millimetres, paired by name; a missing file is
+a missing sensor). A sensor file that is missing, unreadable, truncated, of the wrong bit depth
+or size is that sensor missing on that frame (a warning, the reason in frames.json; --strict
+stops instead). Writes results.json (COCO results with the gate weights of every detection),
+frames.json, annotated frames and an MP4 (GIF where MP4 cannot be written) into --out; the JSON
+files hold the frames done even after Ctrl-C, and --resume continues such a run. Models: a
+shipped model name (e.g. mode-rgbd-cifarnet), a shipped model folder, or a train-expert /
+train-fusion run folder.
+"""
 
 from __future__ import annotations
 
 import argparse
 
-from .common import HelpFormatter, add_bag_options, positive_float, positive_int
+from .common import add_bag_options, add_command, positive_float, positive_int
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "detect",
-        help="detect people with a shipped or trained model; COCO results, frames, video",
-        description="Run a model over the frames of a dataset folder (annotations.json; one "
-        "split) or a plain folder (DIR/rgb/NAME.png and DIR/depth/NAME.png, 16-bit "
-        "millimetres, paired by name; a missing file is a missing sensor). A sensor file "
-        "that is missing, unreadable, truncated, of the wrong bit depth or size is that "
-        "sensor missing on that frame (a warning, the reason in frames.json; --strict stops "
-        "instead). Writes results.json (COCO results with the gate weights of every "
-        "detection), frames.json, annotated frames and an MP4 (GIF where MP4 cannot be "
-        "written) into --out; the JSON files hold the frames done even after Ctrl-C, and "
-        "--resume continues such a run. Models: a shipped model name (e.g. "
-        "mode-rgbd-cifarnet), a shipped model folder, or a train-expert / train-fusion run "
-        "folder.",
-        formatter_class=HelpFormatter,
-    )
+    p = add_command(sub, "detect", __doc__)
     p.add_argument("--model", required=True, metavar="NAME_OR_PATH",
                    help="shipped model name or model / run folder")
     p.add_argument("--input", required=True, metavar="DIR",

@@ -1,5 +1,17 @@
-"""``adafuse evaluate``: AP of trained experts and fused detectors on one split, or of a COCO
-results file against an annotations file."""
+"""AP of expert and fusion runs on a split (sensors may be missing), or of a COCO results file
+
+Two modes. (1) RUN_DIR... --data DIR: evaluate train-expert and train-fusion runs together on
+one split: every expert runs once per frame and every fusion method reuses its outputs. Prints
+AP at IoU 0.6 (and writes 0.4 too) overall, per condition and for far people outdoors; with
+--out also writes the report, per-frame detections with gate weights, and each method's
+detections in the COCO results format. --drop-sensor simulates an unplugged sensor for a stretch
+of every sequence: MoDE and average renormalise over the sensors present, late fusion and that
+sensor's expert then detect nothing. (2) --gt annotations.json --detections results.json: score
+a COCO results file (a list of {image_id, category_id, bbox [x, y, w, h], score}, optionally
+gate_weights {modality: weight}) with the same protocol: AP, AP VOC07, AP 101-point, recall,
+EER, precision/recall/F1 at a score threshold, and pycocotools' COCO AP and AP50
+(docs/evaluation.md).
+"""
 
 from __future__ import annotations
 
@@ -7,7 +19,7 @@ import argparse
 import json
 from pathlib import Path
 
-from .common import HelpFormatter, positive_float, positive_int
+from .common import add_command, positive_float, positive_int
 
 # Options of one mode only, with the value that means "not given".
 _RUN_OPTIONS = {"data": None, "drop_sensor": [], "out": None, "overwrite": False,
@@ -18,24 +30,7 @@ _INTERPOLATIONS = ("all-point", "11-point", "101-point")  # adafuse.engine.metri
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "evaluate",
-        help="AP of expert and fusion runs on a split (sensors may be missing), or of a COCO "
-        "results file",
-        description="Two modes. (1) RUN_DIR... --data DIR: evaluate train-expert and "
-        "train-fusion runs together on one split: every expert runs once per frame and every "
-        "fusion method reuses its outputs. Prints AP at IoU 0.6 (and writes 0.4 too) overall, "
-        "per condition and for far people outdoors; with --out also writes the report, "
-        "per-frame detections with gate weights, and each method's detections in the COCO "
-        "results format. --drop-sensor simulates an unplugged sensor for a stretch of every "
-        "sequence: MoDE and average renormalise over the sensors present, late fusion and "
-        "that sensor's expert then detect nothing. (2) --gt annotations.json --detections "
-        "results.json: score a COCO results file (a list of {image_id, category_id, bbox "
-        "[x, y, w, h], score}, optionally gate_weights {modality: weight}) with the same "
-        "protocol: AP, AP VOC07, AP 101-point, recall, EER, precision/recall/F1 at a score "
-        "threshold, and pycocotools' COCO AP and AP50 (docs/evaluation.md).",
-        formatter_class=HelpFormatter,
-    )
+    p = add_command(sub, "evaluate", __doc__)
     p.add_argument("runs", nargs="*", metavar="RUN_DIR", help="train-expert or train-fusion "
                    "run folders (one expert per modality); mode 1")
     runs = p.add_argument_group("run folders (mode 1)")

@@ -1,26 +1,23 @@
-"""``adafuse export``: a model as ONNX, or as a self-contained shipped-model folder."""
+"""export a model to ONNX (--out FILE.onnx) or to a shipped-model folder
+
+Export a shipped model or a train-expert / train-fusion run. With --out FILE.onnx: one ONNX
+graph of the backbones, region heads and fusion (inputs: one encoded image per modality, the
+region boxes and which sensors are present; outputs: per-region scores, boxes and gate weights;
+the sliding windows and NMS stay outside, described in FILE.onnx.json). Needs pip install
+'adafuse[export]'. With --out DIR: the self-contained shipped-model format (model.json,
+safetensors weights, model card) that --model and adafuse.Detector.load accept, without the run
+folders' absolute paths.
+"""
 
 from __future__ import annotations
 
 import argparse
 
-from .common import HelpFormatter, positive_int
+from .common import add_command, positive_int
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "export",
-        help="export a model to ONNX (--out FILE.onnx) or to a shipped-model folder",
-        description="Export a shipped model or a train-expert / train-fusion run. With --out "
-        "FILE.onnx: one ONNX graph of the backbones, region heads and fusion (inputs: one "
-        "encoded image per modality, the region boxes and which sensors are present; "
-        "outputs: per-region scores, boxes and gate weights; the sliding windows and NMS "
-        "stay outside, described in FILE.onnx.json). Needs pip install 'adafuse[export]'. "
-        "With --out DIR: the self-contained shipped-model format (model.json, safetensors "
-        "weights, model card) that --model and adafuse.Detector.load accept, without the run "
-        "folders' absolute paths.",
-        formatter_class=HelpFormatter,
-    )
+    p = add_command(sub, "export", __doc__)
     p.add_argument("--model", required=True, metavar="NAME_OR_PATH",
                    help="shipped model name or model / run folder")
     p.add_argument("--out", required=True, metavar="FILE.onnx|DIR",

@@ -1,29 +1,26 @@
-"""``adafuse plot``: figures from evaluation records."""
+"""figures from evaluation records: gate-weight timeline, precision-recall curves, qualitative
+frames
+
+Figures from the per-frame records of `adafuse evaluate --out FILE.json` (FILE.frames.json,
+every method) or of a train-fusion run (test_frames.json). --kind timeline (the paper's Fig. 3):
+each expert's mean gate weight per frame along a test sequence, conditions shaded, frames with a
+missing sensor hatched. --kind pr: precision-recall curves of the chosen methods in one plot
+(needs --data for the ground truth). --kind frames (the paper's Fig. 4): one frame per
+condition, RGB beside colourised depth, one method's detections with score and gate weights
+(needs --data). `adafuse benchmark` draws all three itself.
+"""
 
 from __future__ import annotations
 
 import argparse
 
-from .common import HelpFormatter, positive_float
+from .common import add_command, positive_float
 
 KINDS = ("timeline", "pr", "frames")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "plot",
-        help="figures from evaluation records: gate-weight timeline, precision-recall "
-        "curves, qualitative frames",
-        description="Figures from the per-frame records of `adafuse evaluate --out FILE.json` "
-        "(FILE.frames.json, every method) or of a train-fusion run (test_frames.json). "
-        "--kind timeline (the paper's Fig. 3): each expert's mean gate weight per frame "
-        "along a test sequence, conditions shaded, frames with a missing sensor hatched. "
-        "--kind pr: precision-recall curves of the chosen methods in one plot (needs --data "
-        "for the ground truth). --kind frames (the paper's Fig. 4): one frame per condition, "
-        "RGB beside colourised depth, one method's detections with score and gate weights "
-        "(needs --data). `adafuse benchmark` draws all three itself.",
-        formatter_class=HelpFormatter,
-    )
+    p = add_command(sub, "plot", __doc__)
     p.add_argument("frames", metavar="FRAMES.json", help="per-frame records")
     p.add_argument("--kind", choices=KINDS, default="timeline", help="which figure")
     p.add_argument("--method", action="append", default=None,

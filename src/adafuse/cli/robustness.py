@@ -1,30 +1,27 @@
-"""``adafuse robustness``: AP of every benchmark method under sensor corruptions."""
+"""AP of every method of a benchmark folder under RGB and depth corruptions and missing sensors (P,
+mPC, rPC)
+
+Run every trained method of an `adafuse benchmark` folder (single experts, channel fusion,
+average, late, MoDE and its gate used hard as switching) on the test split, clean and under each
+corruption at each severity: RGB noise, blur, weather, digital, low light and camera motion
+blur; depth noise, holes, range truncation, flying pixels, quantization and sunlight dropout
+(flow is recomputed from the corrupted RGB); a sensor missing on every frame or on random
+stretches. Writes OUT/robustness.md (per method P, mPC, rPC; per corruption AP at each
+severity), robustness.json, robustness.csv and robustness.png (AP against severity). Finished
+cells are kept in OUT/cells and not recomputed by a rerun. Frames per cell are subsampled to fit
+--budget-minutes unless --max-images fixes them. docs/robustness.md lists the corruptions and
+their parameters.
+"""
 
 from __future__ import annotations
 
 import argparse
 
-from .common import HelpFormatter, non_negative_int, positive_int
+from .common import add_command, non_negative_int, positive_int
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser(
-        "robustness",
-        help="AP of every method of a benchmark folder under RGB and depth corruptions and "
-        "missing sensors (P, mPC, rPC)",
-        description="Run every trained method of an `adafuse benchmark` folder (single "
-        "experts, channel fusion, average, late, MoDE and its gate used hard as switching) on "
-        "the test split, clean and under each corruption at each severity: RGB noise, blur, "
-        "weather, digital, low light and camera motion blur; depth noise, holes, range "
-        "truncation, flying pixels, quantization and sunlight dropout (flow is recomputed "
-        "from the corrupted RGB); a sensor missing on every frame or on random stretches. "
-        "Writes OUT/robustness.md (per method P, mPC, rPC; per corruption AP at each "
-        "severity), robustness.json, robustness.csv and robustness.png (AP against severity). "
-        "Finished cells are kept in OUT/cells and not recomputed by a rerun. Frames per cell "
-        "are subsampled to fit --budget-minutes unless --max-images fixes them. "
-        "docs/robustness.md lists the corruptions and their parameters.",
-        formatter_class=HelpFormatter,
-    )
+    p = add_command(sub, "robustness", __doc__)
     p.add_argument("--bench", metavar="DIR", help="benchmark folder holding benchmark.json")
     p.add_argument("--out", metavar="DIR", help="output folder (resumes what it holds)")
     p.add_argument("--corruptions", nargs="+", metavar="NAME", default=None,

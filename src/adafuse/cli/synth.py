@@ -1,4 +1,11 @@
-"""``adafuse synth``: generate InOutDoor-Sim."""
+"""generate InOutDoor-Sim, the synthetic changing-conditions RGB-D people dataset
+
+Generate InOutDoor-Sim: RGB-D sequences of a robot driving from bright and dark corridors into a
+street at midday or dusk, with shaking (motion blur), each sequence in a world of its own,
+rendered with physically motivated camera and depth sensor models. Every split (train, val,
+test) has every condition and both times of day. Writes PNG frames, a COCO annotations.json and
+a contact sheet. The same seed gives byte-identical output.
+"""
 
 from __future__ import annotations
 
@@ -6,23 +13,13 @@ import argparse
 import time
 from pathlib import Path
 
-from .common import HelpFormatter, non_negative_int, positive_int
+from .common import add_command, non_negative_int, positive_int
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from adafuse.data.synth.sequences import PRESETS
 
-    synth = sub.add_parser(
-        "synth",
-        help="generate InOutDoor-Sim, the synthetic changing-conditions RGB-D people dataset",
-        description="Generate InOutDoor-Sim: RGB-D sequences of a robot driving from bright "
-        "and dark corridors into a street at midday or dusk, with shaking (motion blur), each "
-        "sequence in a world of its own, rendered with physically motivated camera and depth "
-        "sensor models. Every split (train, val, test) has every condition and both times of "
-        "day. Writes PNG frames, a COCO annotations.json and a contact sheet. The same seed "
-        "gives byte-identical output.",
-        formatter_class=HelpFormatter,
-    )
+    synth = add_command(sub, "synth", __doc__)
     synth.add_argument("--out", required=True, help="output folder (must be empty or absent)")
     presets = ", ".join(
         f"{k} ({sum(p.frames_per_sequence())} frames in {'+'.join(map(str, p.sequences))} "

@@ -1,4 +1,13 @@
-"""``adafuse train-expert``: training stage 1."""
+"""training stage 1: train one Fast R-CNN expert (CifarNet, CifarNet-BN or GoogLeNet-xxs) on one
+modality
+
+Train one expert alone on the train split with a named recipe (--recipe default: CifarNet-BN,
+AdamW, warm-up and cosine decay; --recipe paper: the release's CifarNet, SGD and step schedule),
+dense sliding-window proposals, 2 images per batch. Logs to RUN_DIR/log.csv, validates on the
+val split, checkpoints atomically to RUN_DIR/checkpoint.safetensors and finally prints the test
+split's AP at IoU 0.6, overall and per condition. Runs unchanged under torchrun
+--nproc_per_node=N (DistributedDataParallel).
+"""
 
 from __future__ import annotations
 
@@ -6,7 +15,7 @@ import argparse
 import json
 from pathlib import Path
 
-from .common import HelpFormatter, add_run_options, positive_float, positive_int
+from .common import add_command, add_run_options, positive_float, positive_int
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -15,19 +24,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     from adafuse.engine.stages import OPTIMIZERS
     from adafuse.engine.train_expert import ARCH_SOLVER_DEFAULTS, LR_SCHEDULES, RECIPES
 
-    p = sub.add_parser(
-        "train-expert",
-        help="training stage 1: train one Fast R-CNN expert (CifarNet, CifarNet-BN or "
-        "GoogLeNet-xxs) on one modality",
-        description="Train one expert alone on the train split with a named recipe "
-        "(--recipe default: CifarNet-BN, AdamW, warm-up and cosine decay; --recipe paper: the "
-        "release's CifarNet, SGD and step schedule), dense sliding-window proposals, 2 images "
-        "per batch. Logs to RUN_DIR/log.csv, validates on "
-        "the val split, checkpoints atomically to RUN_DIR/checkpoint.safetensors and finally "
-        "prints the test split's AP at IoU 0.6, overall and per condition. Runs unchanged "
-        "under torchrun --nproc_per_node=N (DistributedDataParallel).",
-        formatter_class=HelpFormatter,
-    )
+    p = add_command(sub, "train-expert", __doc__)
     p.add_argument("--data", required=True, help="dataset folder holding annotations.json")
     p.add_argument("--modality", required=True, choices=list(MODALITIES),
                    help="input modality")

@@ -1,10 +1,19 @@
-"""``adafuse train-fusion``: training stage 2."""
+"""training stage 2: fuse trained experts (MoDE gate, late fusion, average, switching)
+
+Train the fusion of M >= 2 trained experts on the val split (or --train-split), the experts
+frozen: mode (the mixture of deep experts: a gating network weighs each expert per region, loss
+-log sum_i g_i p_i), switching (the same gate used hard: the argmax expert alone), late (a
+classifier on the concatenated region features) or average (no training). Dropout after every
+expert layer (0.1 after ReLUs, 0.5 in FC layers) during training only. Logs to RUN_DIR/log.csv,
+checkpoints atomically, and finally writes the test split's AP (test_eval.json) and per-frame
+detections with gate weights (test_frames.json). Runs under torchrun like train-expert.
+"""
 
 from __future__ import annotations
 
 import argparse
 
-from .common import HelpFormatter, add_run_options, positive_float, positive_int
+from .common import add_command, add_run_options, positive_float, positive_int
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -13,21 +22,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     from adafuse.engine.train_fusion import TRAIN_SPLITS
     from adafuse.fusion import GATE_INPUTS
 
-    p = sub.add_parser(
-        "train-fusion",
-        help="training stage 2: fuse trained experts (MoDE gate, late fusion, average, "
-        "switching)",
-        description="Train the fusion of M >= 2 trained experts on the val split (or "
-        "--train-split), the "
-        "experts frozen: mode (the mixture of deep experts: a gating network weighs each "
-        "expert per region, loss -log sum_i g_i p_i), switching (the same gate used hard: the"
-        " argmax expert alone), late (a classifier on the concatenated region features) or "
-        "average (no training). Dropout after every expert layer (0.1 after ReLUs, 0.5 in FC "
-        "layers) during training only. Logs to RUN_DIR/log.csv, checkpoints atomically, and "
-        "finally writes the test split's AP (test_eval.json) and per-frame detections with "
-        "gate weights (test_frames.json). Runs under torchrun like train-expert.",
-        formatter_class=HelpFormatter,
-    )
+    p = add_command(sub, "train-fusion", __doc__)
     p.add_argument("--method", required=True, choices=FUSION_METHODS, help="fusion method")
     p.add_argument("--experts", required=True, nargs="+", metavar="RUN_DIR",
                    help="train-expert run folders, one per modality, same architecture")

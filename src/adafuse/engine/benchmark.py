@@ -38,7 +38,11 @@ from typing import Any
 from adafuse.core.errors import AdafuseError
 from adafuse.core.files import write_json
 from adafuse.core.settings import settings_diff
+from adafuse.data.modalities import MODALITIES
 from adafuse.engine.common import ADDED_SETTINGS
+from adafuse.engine.evaluate import evaluate_runs
+from adafuse.engine.train_expert import AUGMENTATION_OFF, build_train_config, train_expert
+from adafuse.engine.train_fusion import build_fusion_config, train_fusion
 
 __all__ = ["FUSION_OPTIMIZERS", "FUSION_OPTIMIZER_LR", "BenchmarkConfig", "BenchmarkResult",
            "Job", "fusion_sets", "plan_jobs", "run_benchmark", "set_name", "stage2_settings"]
@@ -157,9 +161,6 @@ def stage2_settings(cfg: BenchmarkConfig, method: str) -> dict[str, Any]:
 def plan_jobs(cfg: BenchmarkConfig) -> tuple[list[Job], list[dict[str, Any]]]:
     """The training jobs and the evaluation groups (one per seed and architecture: the runs
     evaluated together, paths relative to ``cfg.out``)."""
-    from adafuse.data.modalities import MODALITIES
-    from adafuse.engine.train_expert import AUGMENTATION_OFF
-
     if len(set(cfg.modalities)) != len(cfg.modalities) or not cfg.modalities:
         raise AdafuseError(f"--modalities must name distinct modalities, got {cfg.modalities}")
     for m in cfg.modalities:
@@ -271,11 +272,7 @@ def _run_state(job: Job, planned: dict[str, Any]) -> str:
 
 def _planned_config(job: Job) -> dict[str, Any]:
     if job.kind == "expert":
-        from adafuse.engine.train_expert import build_train_config
-
         return build_train_config(**job.settings).to_dict()
-    from adafuse.engine.train_fusion import build_fusion_config
-
     return build_fusion_config(**job.settings).to_dict()
 
 
@@ -296,12 +293,8 @@ def _job_main(kind: str, settings: dict[str, Any], resume: bool, threads: int,
         with open(run_dir / "train.log", "a") as fh, contextlib.redirect_stdout(fh), \
                 contextlib.redirect_stderr(fh):
             if kind == "expert":
-                from adafuse.engine.train_expert import build_train_config, train_expert
-
                 train_expert(build_train_config(**settings), resume=resume)
             else:
-                from adafuse.engine.train_fusion import build_fusion_config, train_fusion
-
                 train_fusion(build_fusion_config(**settings), resume=resume)
     except Exception as exc:  # reported by the parent with the run's name
         detail = str(exc) if isinstance(exc, AdafuseError) else repr(exc)
@@ -416,8 +409,6 @@ def run_benchmark(cfg: BenchmarkConfig, *, log: Callable[[str], None] = print
                   ) -> BenchmarkResult:
     """Train what is missing, evaluate every group on the test split (reusing an evaluation
     whose runs did not change), write BENCH/benchmark.json; returns the reports."""
-    from adafuse.engine.evaluate import evaluate_runs
-
     root = Path(cfg.out)
     if not (Path(cfg.data) / "annotations.json").is_file():
         raise AdafuseError(f"{cfg.data}: no annotations.json (make a dataset with `adafuse "

@@ -28,6 +28,10 @@ from pathlib import Path
 from typing import Any
 
 from adafuse.core.errors import AdafuseError
+from adafuse.data.synth.dataset import SynthConfig, generate_dataset
+from adafuse.engine.bench_report import report_benchmark
+from adafuse.engine.benchmark import BenchmarkConfig, run_benchmark
+from adafuse.engine.experts_io import read_run_config
 
 __all__ = ["DEMO_SIZES", "DemoSize", "demo_benchmark_config", "demo_size", "run_demo"]
 
@@ -86,8 +90,6 @@ def _dataset(out: Path, size: DemoSize, seed: int, progress: bool,
              log: Callable[[str], None]) -> Path:
     """The demo's InOutDoor-Sim in ``out/inoutdoor-sim``, generated unless the folder holds
     one with the same settings."""
-    from adafuse.data.synth.dataset import SynthConfig, generate_dataset
-
     cfg = SynthConfig.resolve(preset="default", seed=seed, frames=size.frames,
                               size=size.size, worlds=size.worlds)
     data = out / "inoutdoor-sim"
@@ -111,8 +113,6 @@ def demo_benchmark_config(out: Path, data: Path, size: DemoSize, *,
                           given_experts: Sequence[tuple[str, str]] = (), jobs: int = 2,
                           device: str = "auto", progress: bool = True) -> Any:
     """The `BenchmarkConfig` the demo runs (``out/benchmark``)."""
-    from adafuse.engine.benchmark import BenchmarkConfig
-
     if {m for m, _ in given_experts} != {m for m, _ in size.shipped}:
         raise AdafuseError("the demo needs exactly the experts of its variant: "
                            + (", ".join(m for m, _ in size.shipped) or "none"))
@@ -135,8 +135,6 @@ SCRATCH_ARCH = "cifarnet-bn"
 def _experts_arch(given_experts: Sequence[tuple[str, str]]) -> str:
     """The architecture of the given expert runs (the benchmark groups by it), or
     `SCRATCH_ARCH` when the demo trains its own."""
-    from adafuse.engine.experts_io import read_run_config
-
     archs = {modality: read_run_config(run)[1].get("arch") for modality, run in given_experts}
     if len(set(archs.values())) > 1:
         raise AdafuseError("the demo's experts must share one architecture, got "
@@ -152,9 +150,6 @@ def run_demo(out: str | Path, *, size: DemoSize, given_experts: Sequence[tuple[s
 
     ``given_experts``: (modality, run folder) for each of ``size.shipped``.
     """
-    from adafuse.engine.bench_report import report_benchmark
-    from adafuse.engine.benchmark import run_benchmark
-
     out = Path(out)
     start = time.perf_counter()
     data = _dataset(out, size, seed, progress, log)
