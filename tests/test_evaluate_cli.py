@@ -9,7 +9,7 @@ import pytest
 
 from adafuse.cli import main as cli_main
 from adafuse.engine.coco_io import (
-    FrameDetections,
+    ResultsFrame,
     evaluate_results_file,
     frames_from_records,
     load_ground_truth,
@@ -214,7 +214,7 @@ def test_written_results_read_back_to_the_same_figures(files, tmp_path):
         boxes = boxes + rng.normal(0, 1.5, (k, 4))
         scores = rng.random(k).astype(np.float32)  # as detectors give them
         weights = [{"rgb": float(w), "depth": float(1 - w)} for w in rng.random(k)]
-        frames.append(FrameDetections(image_id, boxes, scores, weights))
+        frames.append(ResultsFrame(image_id, boxes, scores, weights))
         images.append(ImageResult(boxes, scores, im.boxes, im.ignore, im.condition,
                                   im.distances))
     out = tmp_path / "mine.results.json"
@@ -222,7 +222,7 @@ def test_written_results_read_back_to_the_same_figures(files, tmp_path):
     entries = json.loads(out.read_text())
     assert set(entries[0]) == {"image_id", "category_id", "bbox", "score", "gate_weights"}
     with pytest.raises(ValueError, match="non-finite"):
-        write_coco_results(tmp_path / "bad.json", [FrameDetections(1, A, [math.nan])])
+        write_coco_results(tmp_path / "bad.json", [ResultsFrame(1, A, [math.nan])])
     report = evaluate_results_file(gt_path, out, split="test", coco=False)
     direct = average_precision(images, 0.6)
     assert report["ap"] == pytest.approx(direct.ap, abs=1e-12)

@@ -9,6 +9,7 @@ through `load_annotations` / `load_dataset_index`. This module owns the format's
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -17,7 +18,8 @@ from adafuse.core.errors import AdafuseError
 from adafuse.core.files import read_json
 
 __all__ = ["ANNOTATIONS_NAME", "FORMAT_VERSION", "SIM_CONDITIONS", "SIM_GENERATOR",
-           "condition_order", "load_annotations", "load_dataset_index"]
+           "check_dataset_output", "condition_order", "load_annotations",
+           "load_dataset_index"]
 
 ANNOTATIONS_NAME = "annotations.json"
 # Written as ``info.version`` into annotations.json and as ``format_version`` into the writer's
@@ -73,3 +75,34 @@ def condition_order(images: Iterable[Mapping[str, Any]]) -> list[str]:
     order: InOutDoor-Sim's first, in `SIM_CONDITIONS` order, then any other, sorted."""
     present = {str((im.get("conditions") or {}).get("label")) for im in images}
     return [c for c in SIM_CONDITIONS if c in present] + sorted(present - set(SIM_CONDITIONS))
+
+
+def check_dataset_output(out: Path, *, overwrite: bool, marker: str, kind: str,
+                         sources: Iterable[Path] = ()) -> None:
+    """Refuse a folder a dataset writer must not write into: a file; one that is or holds a
+    source folder; a non-empty one without ``overwrite``; with it, one that does not hold a
+    dataset this writer made (its config file ``marker``; ``kind`` names such a dataset in
+    the message), so that --overwrite never replaces an arbitrary folder; one whose parent
+    cannot be created or written."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise AdafuseError(f"{out} exists and is not a folder")
+    resolved = out.resolve()
+    for src in sources:
+        s = Path(src).resolve()
+        if s == resolved or resolved in s.parents:
+            raise AdafuseError(f"{out} is or contains the source folder {src}; choose another "
+                               "output folder")
+    if out.is_dir() and any(out.iterdir()):
+        if not overwrite:
+            raise AdafuseError(f"{out} is not empty; pass --overwrite to replace it")
+        if not (out / marker).is_file():
+            raise AdafuseError(f"{out} is not empty and does not hold {kind} (no {marker}); "
+                               "refusing to replace it even with --overwrite")
+    parent = resolved.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise AdafuseError(f"cannot create the folder {parent}: {exc.strerror}") from None
+    if not os.access(parent, os.W_OK):
+        raise AdafuseError(f"cannot write to {parent}")

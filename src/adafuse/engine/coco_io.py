@@ -30,7 +30,7 @@ from adafuse.engine.metrics import ImageResult, average_precision, evaluate_by_c
 
 __all__ = [
     "Detections",
-    "FrameDetections",
+    "ResultsFrame",
     "GroundTruth",
     "GroundTruthImage",
     "evaluate_results_file",
@@ -333,7 +333,7 @@ def image_results(gt: GroundTruth, dets: Detections | None = None) -> list[Image
 
 
 @dataclass
-class FrameDetections:
+class ResultsFrame:
     """One frame's detections to write.
 
     Attributes:
@@ -349,7 +349,7 @@ class FrameDetections:
     gate_weights: Sequence[Mapping[str, float]] | None = None
 
 
-def _lines(frames: Iterable[FrameDetections], category_id: int) -> Iterable[str]:
+def _lines(frames: Iterable[ResultsFrame], category_id: int) -> Iterable[str]:
     """One JSON object per detection, formatted directly (5x faster than json.dumps per
     entry): ``repr`` of a finite float is valid JSON and round-trips exactly."""
     names: dict[str, str] = {}  # modality -> its JSON string
@@ -374,7 +374,7 @@ def _lines(frames: Iterable[FrameDetections], category_id: int) -> Iterable[str]
             yield line + "}"
 
 
-def write_coco_results(path: str | Path, frames: Iterable[FrameDetections], *,
+def write_coco_results(path: str | Path, frames: Iterable[ResultsFrame], *,
                        category_id: int = 1) -> int:
     """Write ``frames``' detections in the COCO results format (module docstring), one
     detection per line, atomically (a temporary file renamed); returns the detection count.
@@ -400,8 +400,8 @@ def image_scales(annotations: Mapping[str, Any], scale: float) -> dict[int, tupl
 
 def frames_from_records(records: Iterable[Mapping[str, Any]], modalities: Sequence[str] = (),
                         scales: Mapping[int, tuple[float, float]] | None = None,
-                        ) -> list[FrameDetections]:
-    """`FrameDetections` from ``evaluate``'s per-frame records (``FILE.frames.json``:
+                        ) -> list[ResultsFrame]:
+    """`ResultsFrame` from ``evaluate``'s per-frame records (``FILE.frames.json``:
     ``detections`` [[x1, y1, x2, y2, score], ...] and ``detection_weights`` (D, M) over
     ``modalities``), with boxes divided by the image's ``scales`` (sx, sy) if given. A method
     with fewer than two modalities has no gate weights."""
@@ -416,7 +416,7 @@ def frames_from_records(records: Iterable[Mapping[str, Any]], modalities: Sequen
         rows = rec.get("detection_weights") or []
         if len(modalities) > 1 and len(rows) == len(det):
             weights = [dict(zip(modalities, row, strict=True)) for row in rows]
-        out.append(FrameDetections(image_id=int(rec["image_id"]), boxes=boxes,
+        out.append(ResultsFrame(image_id=int(rec["image_id"]), boxes=boxes,
                                    scores=det[:, 4], gate_weights=weights))
     return out
 

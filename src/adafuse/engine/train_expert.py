@@ -33,7 +33,7 @@ AP over steps), ``tb/`` (TensorBoard, if installed).
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -533,9 +533,11 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
 
 
 def config_from_run(run_dir: str | Path, **overrides: Any) -> TrainExpertConfig:
-    """The config saved in ``run_dir/config.json`` (e.g. to resume), with ``overrides``."""
+    """The config saved in ``run_dir/config.json`` (e.g. to resume), with ``overrides``,
+    through `build_train_config` (its defaults and checks). A run written before recipes
+    existed has no ``recipe`` and was trained with the paper's."""
     saved = read_json(Path(run_dir) / "config.json", "run config")
     known = {f.name for f in fields(TrainExpertConfig)}
-    cfg = TrainExpertConfig(**{k: v for k, v in saved.items() if k in known})
-    return replace(cfg, **overrides)
+    settings = {"recipe": "paper", **{k: v for k, v in saved.items() if k in known}}
+    return build_train_config(**{**settings, **overrides})
 

@@ -44,6 +44,7 @@ from adafuse.data.annotations import condition_order, load_dataset_index
 from adafuse.data.flow import FlowSettings
 from adafuse.data.multimodal import MultiModalBatch, MultiModalDataset, collate_multimodal
 from adafuse.detector import FUSION_METHODS, FusedDetector, build_fusion_head, frame_context
+from adafuse.engine import stages
 from adafuse.engine.checkpoint import save_weights
 from adafuse.engine.common import run_distributed
 from adafuse.engine.experts_io import (
@@ -59,18 +60,6 @@ from adafuse.engine.stage2_cache import (
     DecodedFrames,
     ExpertMapCache,
     collate_cached,
-)
-from adafuse.engine.stages import (
-    RESUMABLE_KEYS,
-    LoopSettings,
-    SamplingSettings,
-    SolverSettings,
-    adamw_groups,
-    build_region_sampler,
-    check_run_folder,
-    check_settings,
-    resolved_config,
-    test_split_report,
 )
 from adafuse.engine.trainer import (
     StepOutput,
@@ -99,7 +88,7 @@ TRAIN_SPLITS = ("val", "train+val", "train")
 
 
 @dataclass(frozen=True, kw_only=True)
-class TrainFusionConfig(SolverSettings, SamplingSettings, LoopSettings):
+class TrainFusionConfig(stages.SolverSettings, stages.SamplingSettings, stages.LoopSettings):
     """The resolved settings of a stage-2 run (written to RUN_DIR/config.json and into every
     checkpoint): the fusion's own below, and the solver ("sgd", the paper's, or "adamw"),
     sampling and loop parts both stages share (`adafuse.engine.stages`). Build it with
@@ -146,7 +135,7 @@ def build_fusion_config(**settings: Any) -> TrainFusionConfig:
         cfg = TrainFusionConfig(**settings)
     except TypeError as exc:
         raise AdafuseError(f"bad fusion setting: {exc}") from None
-    check_settings(cfg, [
+    stages.check_settings(cfg, [
         (cfg.method in FUSION_METHODS,
          f"--method must be one of {', '.join(FUSION_METHODS)}, got {cfg.method!r}"),
         (len(cfg.experts) >= 2, f"--experts needs at least 2 expert runs, got {len(cfg.experts)}"),
@@ -170,7 +159,7 @@ def build_fusion_optimizer(head: nn.Module, cfg: TrainFusionConfig) -> torch.opt
     if cfg.optimizer == "sgd":
         return torch.optim.SGD(list(head.parameters()), lr=cfg.lr, momentum=cfg.momentum,
                                weight_decay=cfg.weight_decay)
-    return torch.optim.AdamW(adamw_groups(head.named_parameters(), cfg.weight_decay),
+    return torch.optim.AdamW(stages.adamw_groups(head.named_parameters(), cfg.weight_decay),
                              lr=cfg.lr, betas=(cfg.momentum, 0.999))
 
 
@@ -307,7 +296,7 @@ def _train(cfg: TrainFusionConfig, resume: bool, device: torch.device, rank: int
            world: int) -> TrainFusionResult:
     run_dir = Path(cfg.out)
     main = rank == 0
-    ckpt_path = check_run_folder(run_dir, resume=resume)
+    ckpt_path = stages.check_run_folder(run_dir, resume=resume)
     runs = [load_expert_run(r) for r in cfg.experts]
     detector = build_fused_detector(cfg.method, runs, cfg.box_source,
                                     gate_input=cfg.gate_input)
@@ -328,7 +317,7 @@ def _train(cfg: TrainFusionConfig, resume: bool, device: torch.device, rank: int
     test_ds = (MultiModalDataset(root=cfg.data, split="test", modalities=mods, scale=scale,
                                  flow=flow, annotations=data) if cfg.test_eval else None)
     proposals = shared_proposals(runs, val_ds[0].size[0])
-    resolved = resolved_config(cfg, device=device, world=world, modalities=mods,
+    resolved = stages.resolved_config(cfg, device=device, world=world, modalities=mods,
                                arch=runs[0].config.arch,
                                expert_weights_sha256=[r.weights_sha256 for r in runs])
 
@@ -344,7 +333,8 @@ def _train(cfg: TrainFusionConfig, resume: bool, device: torch.device, rank: int
                                                  gamma=cfg.lr_gamma) if optimizer else None)
     start = 0
     if resume:
-        start = restore_checkpoint(ckpt_path, settings=cfg.to_dict(), resumable=RESUMABLE_KEYS,
+        start = restore_checkpoint(ckpt_path, settings=cfg.to_dict(),
+                                   resumable=stages.RESUMABLE_KEYS,
                                    path_keys={"data", "out", "experts"}, model=head,
                                    optimizer=optimizer, scheduler=scheduler,
                                    what="fusion head").step
@@ -371,7 +361,7 @@ def _train(cfg: TrainFusionConfig, resume: bool, device: torch.device, rank: int
         if test_ds is not None:
             res = detect_all(test_ds, proposals, fused={cfg.method: detector}, device=device,
                              max_images=cfg.max_eval_images, progress=cfg.progress)[cfg.method]
-            by_split, _ = test_split_report(res.image_results(),
+            by_split, _ = stages.test_split_report(res.image_results(),
                                             condition_order(test_ds.parts[0].images))
             report: dict[str, Any] = {"step": result.step, "method": cfg.method,
                                       "modalities": mods, **by_split}
@@ -407,7 +397,7 @@ def _train_head(cfg: TrainFusionConfig, detector: FusedDetector,
                 resolved: dict[str, Any]) -> TrainerResult:
     """The fusion head's steps from ``start`` to ``cfg.iters`` through `Trainer`: the frozen
     experts run in train mode (stage-2 dropout), the log adds the mean gate weights."""
-    sampler = build_region_sampler(cfg)
+    sampler = stages.build_region_sampler(cfg)
     loop_cfg, collate = cfg, collate_multimodal
     if cfg.expert_cache:
         train_ds = ExpertMapCache(dataset=train_ds, experts=list(detector.experts),

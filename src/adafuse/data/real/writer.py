@@ -17,7 +17,6 @@ dataset (its ``convert_config.json``).
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import sys
 import tempfile
@@ -32,7 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 from adafuse.core.errors import AdafuseError
-from adafuse.data.annotations import FORMAT_VERSION
+from adafuse.data.annotations import FORMAT_VERSION, check_dataset_output
 from adafuse.data.real.geometry import Box, xyxy_to_xywh
 from adafuse.data.real.problems import BadInputError, ProblemLog
 
@@ -139,32 +138,11 @@ def _split_order(split: str) -> tuple[int, str]:
 
 
 def check_output(out: Path, *, overwrite: bool, sources: tuple[Path, ...] = ()) -> None:
-    """Refuse an output folder that must not be written: a non-empty one without
-    ``overwrite``, one that does not hold a converted dataset even with it, one that contains
-    a source folder, one whose parent cannot be written."""
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise AdafuseError(f"{out} exists and is not a folder")
-    resolved = out.resolve()
-    for src in sources:
-        s = Path(src).resolve()
-        if s == resolved or resolved in s.parents:
-            raise AdafuseError(f"{out} is or contains the source folder {src}; choose another "
-                               "output folder")
-    if out.is_dir() and any(out.iterdir()):
-        if not overwrite:
-            raise AdafuseError(f"{out} is not empty; pass --overwrite to replace it")
-        if not (out / CONFIG_NAME).is_file():
-            raise AdafuseError(
-                f"{out} is not empty and does not hold a converted dataset (no {CONFIG_NAME}); "
-                "refusing to replace it even with --overwrite")
-    parent = resolved.parent
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise AdafuseError(f"cannot create the folder {parent}: {exc.strerror}") from None
-    if not os.access(parent, os.W_OK):
-        raise AdafuseError(f"cannot write to {parent}")
+    """Refuse an output folder that must not be written (`check_dataset_output`): a non-empty
+    one without ``overwrite``, one that does not hold a converted dataset even with it, one
+    that contains a source folder, one whose parent cannot be written."""
+    check_dataset_output(out, overwrite=overwrite, marker=CONFIG_NAME,
+                         kind="a converted dataset", sources=sources)
 
 
 def _round(v: float) -> float:

@@ -28,7 +28,12 @@ import cv2
 from tqdm import tqdm
 
 from adafuse.core.errors import AdafuseError
-from adafuse.data.annotations import FORMAT_VERSION, SIM_GENERATOR, load_annotations
+from adafuse.data.annotations import (
+    FORMAT_VERSION,
+    SIM_GENERATOR,
+    check_dataset_output,
+    load_annotations,
+)
 from adafuse.data.synth.contact_sheet import write_contact_sheet
 from adafuse.data.synth.frames import CONDITIONS, GroundTruthPolicy, generate_frames
 from adafuse.data.synth.geometry import Intrinsics
@@ -116,23 +121,8 @@ def parse_size(text: str) -> tuple[int, int]:
 
 
 def _check_output(out: Path, overwrite: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise AdafuseError(f"{out} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()):
-        if not overwrite:
-            raise AdafuseError(f"{out} is not empty; pass --overwrite to replace it")
-        if not (out / "synth_config.json").is_file():
-            # --overwrite replaces a dataset this command wrote, never an arbitrary folder.
-            raise AdafuseError(
-                f"{out} is not empty and does not hold an InOutDoor-Sim dataset "
-                "(no synth_config.json); refusing to replace it even with --overwrite")
-    parent = out.resolve().parent
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise AdafuseError(f"cannot create the folder {parent}: {exc.strerror}") from None
-    if not os.access(parent, os.W_OK):
-        raise AdafuseError(f"cannot write to {parent}")
+    check_dataset_output(out, overwrite=overwrite, marker="synth_config.json",
+                         kind="an InOutDoor-Sim dataset")
 
 
 def _write_sequence(job: tuple) -> tuple[str, int]:
