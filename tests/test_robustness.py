@@ -12,20 +12,19 @@ import pytest
 from adafuse.cli import main as cli_main
 from adafuse.core.errors import AdafuseError
 from adafuse.engine.evaluate import SensorDrop, evaluate_runs
-from adafuse.engine.robustness import (
+from adafuse.engine.robustness import choose_frames, run_robustness
+from adafuse.engine.robustness_plan import (
     DROPOUT_FRACTIONS,
     BenchGroup,
     Cell,
-    choose_frames,
     dropout_stretches,
     load_bench,
     parse_severities,
     plan_cells,
     resolve_corruptions,
-    robustness_metrics,
-    run_robustness,
     sensor_drops,
 )
+from adafuse.engine.robustness_report import robustness_metrics
 from adafuse.engine.train_expert import build_train_config, train_expert
 from adafuse.engine.train_fusion import build_fusion_config, train_fusion
 

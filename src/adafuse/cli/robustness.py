@@ -56,7 +56,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def _list() -> int:
     from adafuse.data.corruptions import CORRUPTIONS, DEFAULT_CORRUPTIONS, QUICK_CORRUPTIONS
-    from adafuse.engine.robustness import DROPOUT_FRACTIONS
+    from adafuse.engine.robustness_plan import DROPOUT_FRACTIONS
 
     for name, c in CORRUPTIONS.items():
         sets = [s for s, names in (("default", DEFAULT_CORRUPTIONS),
@@ -71,12 +71,8 @@ def _list() -> int:
 
 def run(args: argparse.Namespace) -> int:
     from adafuse.core.errors import AdafuseError
-    from adafuse.engine.robustness import (
-        QUICK_BUDGET_MINUTES,
-        QUICK_SEVERITIES,
-        parse_severities,
-        run_robustness,
-    )
+    from adafuse.engine.robustness import QUICK_BUDGET_MINUTES, QUICK_SEVERITIES, run_robustness
+    from adafuse.engine.robustness_plan import parse_severities
 
     if args.list:
         return _list()
