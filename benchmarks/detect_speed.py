@@ -81,7 +81,8 @@ def compare_ap(det, data: Path | None) -> None:
     """AP at IoU 0.6 of the fast path and of the evaluation on the whole test split."""
     from adafuse.data.multimodal import MultiModalDataset
     from adafuse.engine.fused_eval import detect_all
-    from adafuse.engine.metrics import ImageResult, evaluate_by_condition
+    from adafuse.engine.matching import ImageResult
+    from adafuse.engine.metrics import evaluate_by_condition
 
     if data is None:
         sys.exit("--ap needs --data (a dataset folder with a test split)")

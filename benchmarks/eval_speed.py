@@ -20,12 +20,8 @@ import time
 
 import numpy as np
 
-from adafuse.engine.metrics import (
-    COCO_IOU_THRESHOLDS,
-    ImageResult,
-    average_precision,
-    coco_objects,
-)
+from adafuse.engine.matching import ImageResult
+from adafuse.engine.metrics import COCO_IOU_THRESHOLDS, average_precision, coco_objects
 
 
 def synthesize(frames: int, detections: int, people: float, ignored: float,

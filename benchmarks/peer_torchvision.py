@@ -30,7 +30,8 @@ from torchvision.models.detection import fasterrcnn_mobilenet_v3_large_320_fpn
 
 from adafuse.data.augment import TrainAugmentation
 from adafuse.data.loader import DetectionDataset
-from adafuse.engine.metrics import ImageResult, evaluate_by_condition, evaluate_by_size
+from adafuse.engine.matching import ImageResult
+from adafuse.engine.metrics import evaluate_by_condition, evaluate_by_size
 
 INPUT_STD = 64.0
 

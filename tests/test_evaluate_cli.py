@@ -16,7 +16,8 @@ from adafuse.engine.coco_io import (
     results_file_name,
     write_coco_results,
 )
-from adafuse.engine.metrics import ImageResult, average_precision
+from adafuse.engine.matching import ImageResult
+from adafuse.engine.metrics import average_precision
 
 # (x, y, w, h) people boxes.
 A, B, FAR, NEAR, C = [0, 0, 10, 20], [30, 0, 10, 20], [30, 0, 10, 20], [60, 0, 10, 20], [0, 0, 8, 8]

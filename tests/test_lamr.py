@@ -9,14 +9,9 @@ import numpy as np
 import pytest
 
 from adafuse.engine.evaluate import format_lamr_report
-from adafuse.engine.metrics import (
-    LAMR_FPPI,
-    ImageResult,
-    average_precision,
-    evaluate_by_condition,
-    log_average_miss_rate,
-    miss_rate_at_fppi,
-)
+from adafuse.engine.matching import ImageResult
+from adafuse.engine.metrics import average_precision, evaluate_by_condition
+from adafuse.engine.miss_rate import LAMR_FPPI, log_average_miss_rate, miss_rate_at_fppi
 
 TP, FP, IGN = 1, 0, -1
 

@@ -6,16 +6,13 @@ import math
 import numpy as np
 import pytest
 
+from adafuse.engine.matching import ImageResult, equal_error_rate, interpolated_ap, match_detections
 from adafuse.engine.metrics import (
     APResult,
-    ImageResult,
     average_precision,
     coco_ap_per_threshold,
-    equal_error_rate,
     evaluate_by_condition,
     evaluate_by_size,
-    interpolated_ap,
-    match_detections,
 )
 
 A, B, C, D = [0, 0, 10, 20], [30, 0, 40, 20], [60, 0, 70, 20], [90, 0, 100, 20]

@@ -13,12 +13,8 @@ from adafuse.core.errors import AdafuseError
 from adafuse.data.loader import DetectionDataset, collate_samples
 from adafuse.engine.checkpoint import load_checkpoint, load_weights, save_checkpoint
 from adafuse.engine.experts_io import load_expert_run
-from adafuse.engine.metrics import (
-    ImageResult,
-    average_precision,
-    equal_error_rate,
-    evaluate_by_condition,
-)
+from adafuse.engine.matching import ImageResult, equal_error_rate
+from adafuse.engine.metrics import average_precision, evaluate_by_condition
 from adafuse.engine.train_expert import (
     build_optimizer,
     build_proposals,

@@ -14,7 +14,7 @@ _RUN_OPTIONS = {"data": None, "drop_sensor": [], "out": None, "overwrite": False
                 "max_images": None, "no_variants": False, "device": "auto"}
 _FILE_OPTIONS = {"iou": None, "json": False, "score_threshold": None, "by_condition": False,
                  "interpolation": None, "no_coco": False}
-_INTERPOLATIONS = ("all-point", "11-point", "101-point")  # adafuse.engine.metrics'
+_INTERPOLATIONS = ("all-point", "11-point", "101-point")  # adafuse.engine.matching's
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:

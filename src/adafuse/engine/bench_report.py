@@ -21,6 +21,12 @@ from typing import Any
 import numpy as np
 
 from adafuse.engine.benchmark import fusion_sets, set_name, stage2_settings
+from adafuse.engine.matching import (
+    ImageResult,
+    interpolated_ap,
+    match_detections,
+    precision_recall_curve,
+)
 
 __all__ = ["Row", "format_table", "table_rows", "write_reports"]
 
@@ -243,8 +249,6 @@ def _frames_as_images(frames: Sequence[dict[str, Any]], annotations: dict[str, A
                       scale: float) -> list[Any]:
     """`ImageResult`s from one method's per-frame records (boxes in the evaluated image,
     i.e. times ``scale``) and the dataset's COCO ground truth (original pixels)."""
-    from adafuse.engine.metrics import ImageResult
-
     gts: dict[int, list[dict[str, Any]]] = {}
     for a in annotations["annotations"]:
         gts.setdefault(int(a["image_id"]), []).append(a)
@@ -264,8 +268,6 @@ def _frames_as_images(frames: Sequence[dict[str, Any]], annotations: dict[str, A
 def pr_curve(frames: Sequence[dict[str, Any]], annotations: dict[str, Any], scale: float,
              iou: float = 0.6) -> tuple[np.ndarray, np.ndarray, float]:
     """(recall, precision, all-point AP) of one method's per-frame records."""
-    from adafuse.engine.metrics import interpolated_ap, match_detections, precision_recall_curve
-
     m = match_detections(_frames_as_images(frames, annotations, scale), iou)
     precision, recall, _ = precision_recall_curve(m.outcome, m.scores, int(m.num_gt.sum()),
                                                   m.order)

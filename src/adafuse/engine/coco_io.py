@@ -26,7 +26,8 @@ import numpy as np
 
 from adafuse.core.errors import AdafuseError
 from adafuse.core.files import atomic_write_text, read_json
-from adafuse.engine.metrics import ImageResult, average_precision, evaluate_by_condition
+from adafuse.engine.matching import ImageResult
+from adafuse.engine.metrics import average_precision, evaluate_by_condition
 
 __all__ = [
     "Detections",

@@ -28,7 +28,7 @@ from tqdm.auto import tqdm
 
 from adafuse.data.multimodal import MultiModalDataset, MultiModalSample
 from adafuse.detector import FusedDetector, RegionPipeline
-from adafuse.engine.metrics import ImageResult
+from adafuse.engine.matching import ImageResult
 from adafuse.models import FastRCNNExpert
 from adafuse.ops import SlidingWindowProposals
 

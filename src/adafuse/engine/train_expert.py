@@ -53,12 +53,8 @@ from adafuse.data.modalities import get_modality
 from adafuse.detector import RegionPipeline
 from adafuse.engine.checkpoint import load_matching_weights, save_weights
 from adafuse.engine.common import run_distributed
-from adafuse.engine.metrics import (
-    APResult,
-    ImageResult,
-    evaluate_by_condition,
-    evaluate_by_size,
-)
+from adafuse.engine.matching import ImageResult
+from adafuse.engine.metrics import APResult, evaluate_by_condition, evaluate_by_size
 from adafuse.engine.plots import plot_training_curves
 from adafuse.engine.trainer import (
     CHECKPOINT_NAME,
