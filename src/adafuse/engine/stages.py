@@ -25,7 +25,8 @@ import torch
 from torch import nn
 
 from adafuse.core.errors import AdafuseError
-from adafuse.engine.metrics import APResult, ImageResult, evaluate_by_condition, evaluate_by_size
+from adafuse.engine.matching import ImageResult
+from adafuse.engine.metrics import APResult, evaluate_by_condition, evaluate_by_size
 from adafuse.engine.trainer import CHECKPOINT_NAME
 from adafuse.ops import RegionSampler
 
