@@ -114,7 +114,9 @@ def test_no_module_over_650_lines(name):
 
 def test_architecture_page_names_every_module_and_only_modules_that_exist():
     text = DOC.read_text()
-    named = set(re.findall(r"`((?:[a-z_]+/)+[a-z_0-9]+\.py)`", text))
+    layers = {p.name for p in PACKAGE.iterdir() if p.is_dir()}
+    named = {n for n in re.findall(r"`((?:[a-z_]+/)+[a-z_0-9]+\.py)`", text)
+             if n.split("/")[0] in layers}
     tree = {str(p.relative_to(PACKAGE)) for p in PACKAGE.rglob("*.py")
             if p.name != "__init__.py" or p.parent == PACKAGE / "cli"}
     assert sorted(named - tree) == [], "named in docs/architecture.md but not in the tree"

@@ -44,8 +44,8 @@ from tqdm.auto import tqdm
 
 from adafuse.core.errors import AdafuseError
 from adafuse.core.files import read_json, write_json
+from adafuse.data.annotations import load_dataset_index
 from adafuse.data.corruptions import CORRUPTIONS, SEVERITIES, FrameCorruption
-from adafuse.data.loader import load_dataset_index
 from adafuse.engine.evaluate import evaluate_runs
 from adafuse.engine.metrics import json_ready
 from adafuse.engine.robustness_plan import (
