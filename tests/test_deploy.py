@@ -198,9 +198,9 @@ def test_expert_threads_change_nothing_but_speed(tiny_data):
     try:
         model = random_model(method="mode", seed=2)
         parallel = Detector(model=model, color_order="bgr")
-        assert parallel._pool is not None and torch.get_num_threads() == 2
+        assert parallel._runner.pool is not None and torch.get_num_threads() == 2
         in_turn = Detector(model=model, color_order="bgr", expert_threads=1)
-        assert in_turn._pool is None
+        assert in_turn._runner.pool is None
         rec = json.loads((tiny_data / "annotations.json").read_text())["images"][-1]
         rgb, depth = read_frame(tiny_data, rec)
         _compare(parallel(rgb, depth), in_turn(rgb, depth), atol=1e-6)
@@ -218,7 +218,7 @@ def test_fast_path_of_other_heads_equals_the_evaluation(tiny_data):
     # Coarser windows keep the 1024-wide FC layers of the reference path cheap.
     model.proposals = ProposalSettings(min_height=96.0, aspect_ratios=(0.4,))
     fast = Detector(model=model, color_order="bgr")
-    assert fast._flat is None and fast._prefilters is None
+    assert fast._runner.flat is None and fast._runner.prefilters is None
     rec = json.loads((tiny_data / "annotations.json").read_text())["images"][-1]
     rgb, depth = read_frame(tiny_data, rec)
     for given in ((rgb, depth), (None, depth)):
@@ -244,12 +244,12 @@ def _assert_fast_path_equals_evaluation(tiny_data, model, fast: Detector) -> Non
 def test_a_frame_context_gate_takes_the_fast_path_and_equals_the_evaluation(tiny_data):
     model = random_model(method="mode", seed=3, gate_input="regions+frame")
     fast = Detector(model=model, color_order="bgr")
-    assert fast._flat is not None and fast._flat.context_weight is not None
+    assert fast._runner.flat is not None and fast._runner.flat.context_weight is not None
     _assert_fast_path_equals_evaluation(tiny_data, model, fast)
     ds = MultiModalDataset(root=tiny_data, split="test", modalities=["rgb", "depth"])
     ref = Detector(model=model, color_order="bgr", fast=False)
     # Without its context block the gate's weights would differ: the context is used.
-    flat = fast._flat
+    flat = fast._runner.flat
     rgb, depth = read_frame(tiny_data, ds.images[0])
     kept = flat.context_weight
     flat.context_weight = [torch.zeros_like(w) for w in kept]
@@ -264,7 +264,7 @@ def test_a_scores_gate_runs_the_structured_fast_path_and_equals_the_evaluation(t
     fast = Detector(model=model, color_order="bgr")
     # The flat heads fold the gate's first layer into the experts' maps; this gate also reads
     # their scores, so the fast path keeps the heads as they are.
-    assert fast._flat is None
+    assert fast._runner.flat is None
     _assert_fast_path_equals_evaluation(tiny_data, model, fast)
 
 
@@ -274,13 +274,13 @@ def test_the_fast_path_of_roi_align_experts_equals_the_evaluation(tiny_data, met
     model = random_model(mods, method=method, seed=1, arch="cifarnet-bn-align")
     fast = Detector(model=model, color_order="bgr")
     ref = Detector(model=model, color_order="bgr", fast=False)
-    pipeline = fast._pipelines[True]
-    assert fast._align and len(pipeline._prefilters) == len(mods)
+    pipeline = fast._runner.pipelines[True]
+    assert fast._runner.align and len(pipeline._prefilters) == len(mods)
     assert bool(pipeline._late_tables) == (method == "late")
     # The channels-last backbones round differently, and these untrained experts give many
     # equal scores, whose NMS order float rounding decides; with the model's own backbones
     # the pre-filter path must give the evaluation's detections exactly.
-    fast._backbones = [e.backbone for e in fast.experts]
+    fast._runner.backbones = [e.backbone for e in fast.experts]
     for rec in json.loads((tiny_data / "annotations.json").read_text())["images"][-3:]:
         rgb, depth = read_frame(tiny_data, rec)
         a = fast(rgb, depth)

@@ -4,6 +4,7 @@ Sits between the engine and the CLI: it may use the data encoders, the detector,
 and the engine's run loaders; nothing below imports it.
 
 * `adafuse.deploy.detector`: `Detector`, the Python API (`Detector.load`, ``det(rgb, depth)``).
+* `adafuse.deploy.frame_detect`: `FrameRunner`, the detector's per-frame computation.
 * `adafuse.deploy.zoo`: the shipped-model folder format, `load_model`, `save_model`.
 * `adafuse.deploy.inputs`: in-memory frames to the experts' inputs (the dataset's encodings).
 * `adafuse.deploy.regions`: exact RoI pooling by table look-up, the linear pre-filter.
