@@ -8,8 +8,9 @@ and the engine's run loaders; nothing below imports it.
 * `adafuse.deploy.zoo`: the shipped-model folder format, `load_model`, `save_model`.
 * `adafuse.deploy.inputs`: in-memory frames to the experts' inputs (the dataset's encodings).
 * `adafuse.deploy.regions`: exact RoI pooling by table look-up, the linear pre-filter.
-* `adafuse.deploy.sources`, `adafuse.deploy.annotate`, `adafuse.deploy.run`: ``adafuse
-  detect`` (input folders, drawing, videos, COCO results).
+* `adafuse.deploy.sources`, `adafuse.deploy.annotate`, `adafuse.deploy.run`,
+  `adafuse.deploy.output`, `adafuse.deploy.resume`: ``adafuse detect`` (input folders,
+  drawing, videos, COCO results, resuming).
 * `adafuse.deploy.export`: ONNX export of the fused detector.
 """
 
