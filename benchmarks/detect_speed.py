@@ -58,8 +58,10 @@ def load_frames(data: Path | None, count: int) -> list[tuple[np.ndarray, np.ndar
 
         tmp = Path(tempfile.mkdtemp(prefix="adafuse-detect-speed-"))
         data = tmp / "sim"
-        print(f"generating {max(count, 8)} default-preset frames (640x480) into {data} ...")
-        generate_dataset(data, SynthConfig.resolve(preset="default", frames=max(count, 8)),
+        # The default preset has one world per sequence: at least one frame for each.
+        n = max(count, len(SynthConfig.resolve(preset="default").specs()))
+        print(f"generating {n} default-preset frames (640x480) into {data} ...")
+        generate_dataset(data, SynthConfig.resolve(preset="default", frames=n),
                          workers=2, progress=False, contact_sheet=False)
     frames = []
     for split in ("test", "val", "train"):

@@ -141,15 +141,16 @@ class TrainExpertConfig(SolverSettings, SamplingSettings, LoopSettings):
     modality: str
     arch: str
     out: str
-    # The field defaults are the paper recipe's, so that the config.json of a run made before
-    # recipes existed reads back as what it was; build_train_config starts from "default".
-    recipe: str = "paper"
+    # The recipe's and the architecture's settings have no default here: `build_train_config`
+    # fills them from RECIPES and ARCH_SOLVER_DEFAULTS, the one place they stand (and
+    # `config_from_run` reads a run made before recipes existed as the paper recipe's).
+    recipe: str
     iters: int = 2000
-    lr_schedule: str = "step"  # step: x lr_gamma every lr_step; cosine: to 0 at iters
-    warmup_iters: int = 0  # linear warm-up from lr / 100
-    weight_decay: float = 0.004
-    lr_step: int = 60000
-    first_conv_lr_mult: float = 1.0 / 64.0**2
+    lr_schedule: str  # step: x lr_gamma every lr_step; cosine: to 0 at iters
+    warmup_iters: int  # linear warm-up from lr / 100
+    weight_decay: float
+    lr_step: int
+    first_conv_lr_mult: float
     scale: float = 1.0
     flow_method: str = "auto"
     # Sliding windows for an image of height H: heights from proposal_min_height * H / 480 to
