@@ -273,6 +273,29 @@ def test_run_folders_write_results_files_that_score_the_same(tiny_data, tmp_path
         want = expected[key]
         assert (scored[key] is None and math.isnan(want)) or scored[key] == pytest.approx(
             want, abs=1e-6), key
+    # With the Caltech toolbox's matching and a height range given in the dataset's pixels
+    # (the run evaluates at half size), the results file scores the same under it.
+    ann = json.loads((tiny_data / "annotations.json").read_text())
+    test_ids = {im["id"] for im in ann["images"] if im["split"] == "test"}
+    heights = sorted(a["bbox"][3] for a in ann["annotations"]
+                     if a["image_id"] in test_ids and not a.get("ignore"))
+    median = heights[len(heights) // 2]  # some people below it, some at or above
+    caltech = ["--protocol", "caltech", "--height-range", f"{median}"]
+    out_c = tmp_path / "ev_caltech.json"
+    assert cli_main(["evaluate", str(run), "--data", str(tiny_data), "--out", str(out_c),
+                     "--quiet", "--device", "cpu", *caltech]) == 0
+    report_c = json.loads(out_c.read_text())
+    assert report_c["protocol"]["height_range"] == [float(median), None]
+    capsys.readouterr()
+    scored_c = _json(capsys, "--gt", tiny_data / "annotations.json", "--detections",
+                     tmp_path / report_c["coco_results"]["expert:rgb"], "--split", "test",
+                     "--no-coco", "--iou", "0.5", *caltech)
+    expected_c = report_c["methods"]["expert:rgb"]["iou_0.5"]["all"]
+    for key in ("ap", "lamr", "true_positives", "num_gt", "num_ignored"):
+        want = expected_c[key]
+        assert (scored_c[key] is None and math.isnan(want)) or scored_c[key] == pytest.approx(
+            want, abs=1e-6), key
+    assert expected_c["num_ignored"] > expected["num_ignored"]  # the range ignored some
     # A second --out run refuses to overwrite the results files too.
     out.unlink()
     out.with_suffix(".frames.json").unlink()

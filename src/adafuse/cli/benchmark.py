@@ -14,7 +14,14 @@ from __future__ import annotations
 
 import argparse
 
-from .common import add_command, non_negative_int, positive_float, positive_int
+from .common import (
+    add_command,
+    add_protocol_options,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    protocol_from_args,
+)
 
 
 def comma_list(text: str) -> tuple[str, ...]:
@@ -79,6 +86,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="runs trained at once (the CPU threads are shared between them)")
     p.add_argument("--max-test-images", type=non_negative_int, default=0,
                    help="evaluate on at most this many evenly spaced test frames (0: all)")
+    add_protocol_options(p)
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
@@ -87,8 +95,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from adafuse.engine.bench_report import report_benchmark
     from adafuse.engine.benchmark import BenchmarkConfig, run_benchmark
+    from adafuse.engine.caltech import protocol_record
     from adafuse.engine.train_expert import RECIPES
 
+    protocol = protocol_from_args(args)
     cfg = BenchmarkConfig(
         data=args.data, out=args.out, seeds=args.seeds, recipe=args.recipe,
         archs=args.archs or (RECIPES[args.recipe]["arch"],),
@@ -99,6 +109,7 @@ def run(args: argparse.Namespace) -> int:
         scale=args.scale, jobs=args.jobs, channel_fusion=not args.no_channel_fusion,
         augment=not args.no_augment, max_test_images=args.max_test_images or None,
         given_experts=tuple(args.expert), device=args.device,
+        protocol=None if protocol is None else protocol_record(protocol),
         progress=not args.quiet)
     result = run_benchmark(cfg)
     report_benchmark(result, command=args.command_line)

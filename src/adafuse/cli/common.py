@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import math
 
-__all__ = ["HelpFormatter", "add_bag_options", "add_command", "add_run_options", "non_negative_int",
+__all__ = ["PROTOCOLS", "HelpFormatter", "add_bag_options", "add_command", "add_protocol_options",
+           "protocol_from_args", "add_run_options", "non_negative_int",
            "positive_float", "positive_int"]
 
 
@@ -98,3 +100,43 @@ def add_bag_options(p: argparse.ArgumentParser | argparse._ArgumentGroup, *,
                        "reprojected into the colour camera")
         p.add_argument("--depth-info-topic", default=None, metavar="TOPIC",
                        help="depth camera_info (see --rgb-info-topic)")
+
+
+# adafuse.engine.caltech.PROTOCOLS (not imported here: --help stays free of the library).
+PROTOCOLS = ("adafuse", "caltech")
+
+
+def _height_range(text: str) -> tuple[float, float]:
+    lo_text, _, hi_text = text.partition(":")
+    try:
+        lo, hi = float(lo_text), float(hi_text) if hi_text else math.inf
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LO or LO:HI pixels, got {text!r}") from None
+    if not 0 <= lo < hi:
+        raise argparse.ArgumentTypeError(f"needs 0 <= LO < HI, got {text!r}")
+    return lo, hi
+
+
+def add_protocol_options(p: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
+    """``--protocol`` and ``--height-range``: the matching behind every AP and miss rate
+    (`protocol_from_args` reads them)."""
+    p.add_argument("--protocol", choices=PROTOCOLS, default="adafuse",
+                   help="adafuse: the paper's matching (IoU with every person, ignored people "
+                   "by IoU); caltech: the Caltech / KAIST toolbox's (docs/evaluation.md)")
+    p.add_argument("--height-range", type=_height_range, default=None, metavar="LO[:HI]",
+                   help="with --protocol caltech: people outside LO..HI px tall are ignored "
+                   "and detections outside LO/1.25..HI*1.25 dropped (KAIST's reasonable "
+                   "setting: 55; default: every height)")
+
+
+def protocol_from_args(args: argparse.Namespace):
+    """The `adafuse.engine.caltech.CaltechProtocol` of ``--protocol caltech``, or None for
+    adafuse's matching."""
+    from adafuse.core.errors import AdafuseError
+    from adafuse.engine.caltech import CaltechProtocol
+
+    if args.protocol != "caltech":
+        if args.height_range is not None:
+            raise AdafuseError("--height-range is a setting of --protocol caltech")
+        return None
+    return CaltechProtocol(height_range=args.height_range)

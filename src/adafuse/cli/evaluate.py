@@ -10,7 +10,9 @@ sensor's expert then detect nothing. (2) --gt annotations.json --detections resu
 a COCO results file (a list of {image_id, category_id, bbox [x, y, w, h], score}, optionally
 gate_weights {modality: weight}) with the same protocol: AP, AP VOC07, AP 101-point, recall,
 EER, precision/recall/F1 at a score threshold, and pycocotools' COCO AP and AP50
-(docs/evaluation.md).
+(docs/evaluation.md). In both modes --protocol caltech matches by the Caltech pedestrian
+toolbox's rules (squarified boxes, ignore regions by intersection over the detection, an
+optional evaluated height range), the computation behind published KAIST and LLVIP miss rates.
 """
 
 from __future__ import annotations
@@ -19,7 +21,13 @@ import argparse
 import json
 from pathlib import Path
 
-from .common import add_command, positive_float, positive_int
+from .common import (
+    add_command,
+    add_protocol_options,
+    positive_float,
+    positive_int,
+    protocol_from_args,
+)
 
 # Options of one mode only, with the value that means "not given".
 _RUN_OPTIONS = {"data": None, "drop_sensor": [], "out": None, "overwrite": False,
@@ -77,6 +85,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        "table")
     files.add_argument("--no-coco", action="store_true",
                        help="skip pycocotools' coco_ap and coco_ap50 (null; faster)")
+    add_protocol_options(p.add_argument_group("matching protocol (both modes)"))
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -116,7 +125,7 @@ def _run_files(args: argparse.Namespace) -> int:
         args.gt, args.detections, split=args.split, iou_threshold=iou,
         score_threshold=0.5 if args.score_threshold is None else args.score_threshold,
         interpolation=args.interpolation or "all-point", by_condition=args.by_condition,
-        coco=not args.no_coco)
+        coco=not args.no_coco, protocol=protocol_from_args(args))
     if args.json:
         print(json.dumps(report, indent=2, allow_nan=False))
     else:
@@ -166,7 +175,8 @@ def _run_folders(args: argparse.Namespace) -> int:
     drops = [parse_sensor_drop(t) for t in args.drop_sensor]
     report, frames = evaluate_runs(args.runs, data=args.data, split=split, drops=drops,
                                    device=args.device, max_images=args.max_images,
-                                   progress=not args.quiet, variants=not args.no_variants)
+                                   progress=not args.quiet, variants=not args.no_variants,
+                                   protocol=protocol_from_args(args))
     print(format_report(report, 0.6))
     print()
     print(format_lamr_report(report))

@@ -17,7 +17,13 @@ from __future__ import annotations
 
 import argparse
 
-from .common import add_command, non_negative_int, positive_int
+from .common import (
+    add_command,
+    add_protocol_options,
+    non_negative_int,
+    positive_int,
+    protocol_from_args,
+)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -47,6 +53,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--list", action="store_true",
                    help="list the corruptions with their parameters per severity and exit")
+    add_protocol_options(p)
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run)
 
@@ -88,7 +95,8 @@ def run(args: argparse.Namespace) -> int:
     res = run_robustness(bench=args.bench, out=args.out, corruptions=corruptions,
                          severities=severities, max_images=args.max_images,
                          budget_minutes=budget, seed=args.seed, device=args.device,
-                         progress=not args.quiet, variants=not args.no_switching)
+                         progress=not args.quiet, variants=not args.no_switching,
+                         protocol=protocol_from_args(args))
     width = max((len(k) for k in res.summary), default=6) + 2
     print("method".ljust(width) + f"{'P':>7s}{'mPC':>7s}{'rPC':>7s}")
     for label, s in res.summary.items():

@@ -39,6 +39,7 @@ from adafuse.core.errors import AdafuseError
 from adafuse.core.files import write_json
 from adafuse.core.settings import settings_diff
 from adafuse.data.modalities import MODALITIES
+from adafuse.engine.caltech import CaltechProtocol, protocol_record
 from adafuse.engine.common import ADDED_SETTINGS
 from adafuse.engine.evaluate import evaluate_runs
 from adafuse.engine.train_expert import AUGMENTATION_OFF, build_train_config, train_expert
@@ -101,6 +102,9 @@ class BenchmarkConfig:
     # the user's own train-expert runs), used as they are instead of being trained; a stacked
     # modality ("rgb+depth") stands for that channel fusion. One training seed only.
     given_experts: tuple[tuple[str, str], ...] = ()
+    # The evaluation's matching: None, adafuse's (the paper's); or a Caltech toolbox protocol's
+    # record (`adafuse.engine.caltech.protocol_record`), e.g. for KAIST miss rates.
+    protocol: dict[str, Any] | None = None
     device: str = "auto"
     progress: bool = True
 
@@ -426,14 +430,16 @@ def run_benchmark(cfg: BenchmarkConfig, *, log: Callable[[str], None] = print
     timings["train"] = time.perf_counter() - timings["train"]
     reports: dict[str, dict[str, Any]] = {}
     timings["evaluate"] = time.perf_counter()
+    protocol = CaltechProtocol.from_record(cfg.protocol)
     for g in groups:
         key = f"seed{g['seed']}/{g['arch']}"
         path = root / g["report"]
         fingerprint = _group_fingerprint(root, g["runs"])
         if path.is_file():
             old = json.loads(path.read_text())
-            if old.get("fingerprint") == fingerprint and old.get("max_images") == \
-                    cfg.max_test_images:
+            if (old.get("fingerprint") == fingerprint
+                    and old.get("max_images") == cfg.max_test_images
+                    and old.get("protocol", {"protocol": "adafuse"}) == protocol_record(protocol)):
                 log(f"reusing the evaluation of {key} ({path})")
                 reports[key] = old
                 continue
@@ -441,7 +447,8 @@ def run_benchmark(cfg: BenchmarkConfig, *, log: Callable[[str], None] = print
         report, frames = evaluate_runs([root / r for r in g["runs"]], data=cfg.data,
                                        split="test", device=cfg.device,
                                        max_images=cfg.max_test_images,
-                                       progress=cfg.progress, box_variant=False)
+                                       progress=cfg.progress, box_variant=False,
+                                       protocol=protocol)
         report.update(fingerprint=fingerprint, max_images=cfg.max_test_images, scale=cfg.scale)
         path.parent.mkdir(parents=True, exist_ok=True)
         write_json(path.with_suffix(".frames.json"), frames)

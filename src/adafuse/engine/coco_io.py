@@ -26,6 +26,7 @@ import numpy as np
 
 from adafuse.core.errors import AdafuseError
 from adafuse.core.files import atomic_write_text, read_json
+from adafuse.engine.caltech import CaltechProtocol, describe_protocol, protocol_record
 from adafuse.engine.matching import ImageResult
 from adafuse.engine.metrics import average_precision, evaluate_by_condition
 
@@ -485,8 +486,10 @@ def evaluate_results_file(
     by_condition: bool = False,
     coco: bool = True,
     far_condition: str = "outdoor",
+    protocol: CaltechProtocol | None = None,
 ) -> dict[str, Any]:
-    """Score a COCO results file against an annotations file.
+    """Score a COCO results file against an annotations file (matched by adafuse's rules, or
+    with ``protocol`` the Caltech toolbox's, `adafuse.engine.caltech`).
 
     Returns one JSON-ready dict (NaN as None): the inputs, every `APResult` field of all
     images, ``mean_gate_weights`` when detections carry them, and with ``by_condition`` a
@@ -496,7 +499,8 @@ def evaluate_results_file(
     gt = load_ground_truth(gt_path, split)
     dets = load_detections(detections_path, gt)
     images = image_results(gt, dets)
-    options = dict(interpolation=interpolation, score_threshold=score_threshold, coco=coco)
+    options = dict(interpolation=interpolation, score_threshold=score_threshold, coco=coco,
+                   protocol=protocol)
     if by_condition:
         table = dict(evaluate_by_condition(images, iou_threshold,
                                            conditions=_conditions_present(gt),
@@ -517,7 +521,8 @@ def evaluate_results_file(
 
     report: dict[str, Any] = {
         "gt": str(gt.path), "detections": str(dets.path), "split": split,
-        "detections_outside_split": dets.outside_split, **entry("all")}
+        "detections_outside_split": dets.outside_split, "protocol": protocol_record(protocol),
+        **entry("all")}
     if by_condition:
         report["by_condition"] = {k: entry(k) for k in table if k != "all"}
     return report
@@ -545,10 +550,13 @@ def format_results_report(report: Mapping[str, Any]) -> str:
              f"IoU {report['iou_threshold']:g}, AP = {report['interpolation']}, "
              f"{report['num_detections']} detections counted, "
              f"{report['num_ignored_detections']} on ignored people"
+             + ("" if report.get("protocol", {}).get("protocol", "adafuse") == "adafuse"
+                else " or dropped by height")
              + (f", {report['detections_outside_split']} outside the split left out"
                 if report["detections_outside_split"] else ""),
              "percent; COCO = AP at IoU 0.50:0.95 by pycocotools, AP50 at 0.5; LAMR = "
-             "log-average miss rate over FPPI 1e-2..1e0 at this IoU (lower is better)", head,
+             "log-average miss rate over FPPI 1e-2..1e0 at this IoU (lower is better); "
+             + describe_protocol(report.get("protocol")), head,
              row("all", report)]
     for name, r in report.get("by_condition", {}).items():
         lines.append(row(name, r))

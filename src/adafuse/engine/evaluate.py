@@ -23,6 +23,7 @@ from adafuse.data.annotations import condition_order, load_dataset_index
 from adafuse.data.loader import RawCorruption
 from adafuse.data.multimodal import MultiModalDataset, MultiModalSample
 from adafuse.detector import FusedDetector
+from adafuse.engine.caltech import CaltechProtocol, describe_protocol, protocol_record
 from adafuse.engine.experts_io import (
     ExpertRun,
     load_expert_run,
@@ -99,6 +100,7 @@ def evaluate_runs(
     variants: bool = True,
     box_variant: bool = True,
     corruption: RawCorruption | None = None,
+    protocol: CaltechProtocol | None = None,
 ) -> tuple[dict[str, Any], dict[str, list[dict[str, Any]]]]:
     """AP at IoU 0.6 and 0.4 (overall, per condition, far outdoor people) of every run, and the
     per-frame records (detections, gate weights) of every run.
@@ -109,6 +111,10 @@ def evaluate_runs(
 
     ``corruption`` corrupts the raw sensor data of every frame before encoding (flow is
     computed from the corrupted RGB); see `adafuse.data.loader.DetectionDataset`.
+
+    ``protocol``: every table matched by the Caltech toolbox's rules
+    (`adafuse.engine.caltech`) instead of adafuse's, its height range in the dataset's pixels
+    (scaled here with the runs' ``--scale``); the report's ``protocol`` says which.
 
     Returns (report, frames): report["methods"][name] holds ``iou_0.6``/``iou_0.4`` tables
     (overall and per condition; ``iou_0.5`` too, for the log-average miss rate ``lamr``),
@@ -191,9 +197,11 @@ def evaluate_runs(
                          max_images=max_images, progress=progress)
     conditions = condition_order(dataset.parts[0].images)
     height = dataset[0].size[0]
+    given_protocol, protocol = protocol, protocol.scaled(scale) if protocol else None
     report: dict[str, Any] = {
         "data": str(data), "split": split, "frames": len(next(iter(results.values())).frames),
-        "drops": [vars(d) for d in drops], "runs": [str(d) for d in dirs], "methods": {}}
+        "drops": [vars(d) for d in drops], "runs": [str(d) for d in dirs],
+        "protocol": protocol_record(given_protocol), "methods": {}}
     for name, res in results.items():
         entry: dict[str, Any] = {"modalities": list(res.modalities),
                                  "frames_without_input": res.skipped}
@@ -201,13 +209,13 @@ def evaluate_runs(
             entry["why_no_input"] = res.skip_reason
         images = res.image_results()
         for iou in (0.6, 0.4):
-            by = evaluate_by_condition(images, iou, conditions=conditions)
+            by = evaluate_by_condition(images, iou, conditions=conditions, protocol=protocol)
             entry[f"iou_{iou}"] = {k: v.as_dict() for k, v in by.items()}
-            entry[f"by_size_iou_{iou}"] = {
-                k: v.as_dict() for k, v in evaluate_by_size(images, height, iou).items()}
+            entry[f"by_size_iou_{iou}"] = {k: v.as_dict() for k, v in evaluate_by_size(
+                images, height, iou, protocol=protocol).items()}
         # IoU 0.5 as well: the pedestrian benchmarks' (KAIST, LLVIP) log-average miss rate is
         # reported there (``lamr`` in every table; `format_lamr_report`).
-        by = evaluate_by_condition(images, LAMR_IOU, conditions=conditions)
+        by = evaluate_by_condition(images, LAMR_IOU, conditions=conditions, protocol=protocol)
         entry[f"iou_{LAMR_IOU}"] = {k: v.as_dict() for k, v in by.items()}
         if name in fused and fused[name].method != "late":  # late fusion has no weights
             entry["mean_frame_weights_by_condition"] = mean_weights_by_condition(res)
@@ -229,7 +237,9 @@ def format_report(report: dict[str, Any], iou: float = 0.6) -> str:
         return "n/a" if x is None or math.isnan(x) else f"{100 * x:.1f}"
 
     lines = [f"AP at IoU {iou} (percent), {report['split']} split, {report['frames']} frames"
-             + (f", sensors dropped: {report['drops']}" if report["drops"] else ""),
+             + (f", sensors dropped: {report['drops']}" if report["drops"] else "")
+             + (f"; {describe_protocol(report['protocol'])}"
+                if report.get("protocol", {}).get("protocol", "adafuse") != "adafuse" else ""),
              "method".ljust(width) + "".join(f"{s[:13]:>14s}" for s in subsets)
              + f"{'recall':>9s}{'EER':>7s}"]
     for name, entry in methods.items():
@@ -260,7 +270,8 @@ def format_lamr_report(report: dict[str, Any], iou: float = LAMR_IOU) -> str:
     def pct(x: float | None) -> str:
         return "n/a" if x is None or math.isnan(x) else f"{100 * x:.1f}"
 
-    lines = [f"log-average miss rate at IoU {iou} (percent, FPPI 1e-2..1e0; lower is better)",
+    lines = [f"log-average miss rate at IoU {iou} (percent, FPPI 1e-2..1e0; lower is better; "
+             f"{describe_protocol(report.get('protocol'))})",
              "method".ljust(width) + "".join(f"{s[:13]:>14s}" for s in subsets)]
     for name, entry in methods.items():
         table = entry[f"iou_{iou}"]

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from adafuse.engine.caltech import HEIGHT_MARGIN, CaltechProtocol, caltech_matching
 from adafuse.engine.matching import (
     FALSE_POSITIVE,
     IGNORED,
@@ -52,7 +53,7 @@ from adafuse.engine.miss_rate import log_average_miss_rate
 __all__ = ["COCO_IOU_THRESHOLDS", "DISTANCE_BINS", "HEIGHT_BINS", "APResult", "ImageResult",
            "average_precision", "coco_ap_per_threshold", "coco_average_precision",
            "coco_objects", "evaluate_by_condition", "evaluate_by_size", "json_ready",
-           "summarize"]
+           "match_images", "summarize"]
 
 # pycocotools' Params.iouThrs: 0.50, 0.55, ..., 0.95.
 COCO_IOU_THRESHOLDS = tuple(np.linspace(0.5, 0.95, int(np.round((0.95 - 0.5) / 0.05)) + 1))
@@ -127,6 +128,15 @@ def json_ready(obj: Any) -> Any:
 # Every metric of a matching
 
 
+def match_images(images: Sequence[ImageResult], iou_threshold: float,
+                 protocol: CaltechProtocol | None = None) -> Matching:
+    """adafuse's matching (`adafuse.engine.matching`, the paper's protocol), or with a
+    ``protocol`` the Caltech toolbox's (`adafuse.engine.caltech`)."""
+    if protocol is None:
+        return match_detections(images, iou_threshold)
+    return caltech_matching(images, iou_threshold, protocol)
+
+
 def _ratio(num: float, den: float) -> float:
     return num / den if den > 0 else math.nan
 
@@ -193,11 +203,13 @@ def average_precision(
     interpolation: str = "all-point",
     score_threshold: float = 0.5,
     coco: bool = False,
+    protocol: CaltechProtocol | None = None,
 ) -> APResult:
     """All metrics of ``images`` at ``iou_threshold`` (module docstring); with ``coco`` also
-    pycocotools' ``coco_ap`` and ``coco_ap50`` (seconds per 100k detections)."""
-    result = summarize(match_detections(images, iou_threshold), interpolation=interpolation,
-                       score_threshold=score_threshold)
+    pycocotools' ``coco_ap`` and ``coco_ap50`` (seconds per 100k detections); matched by the
+    Caltech toolbox's rules with a ``protocol`` (`adafuse.engine.caltech`)."""
+    result = summarize(match_images(images, iou_threshold, protocol),
+                       interpolation=interpolation, score_threshold=score_threshold)
     if coco:
         result.coco_ap, result.coco_ap50 = coco_average_precision(images)
     return result
@@ -298,15 +310,17 @@ def evaluate_by_condition(
     interpolation: str = "all-point",
     score_threshold: float = 0.5,
     coco: bool = False,
+    protocol: CaltechProtocol | None = None,
 ) -> Mapping[str, APResult]:
     """The metrics overall (key ``all``), per condition label, and for far people in
     ``far_condition`` frames (key ``<far_condition>_far``: people nearer than
     ``far_distance_m`` ignored).
 
     ``conditions`` fixes the labels reported (default: those present, in order of appearance).
-    One matching serves the overall figure and every condition.
+    One matching serves the overall figure and every condition (``protocol``: as in
+    `average_precision`).
     """
-    matching = match_detections(images, iou_threshold)
+    matching = match_images(images, iou_threshold, protocol)
     labels = list(conditions) if conditions is not None else list(
         dict.fromkeys(im.condition for im in images)
     )
@@ -326,7 +340,7 @@ def evaluate_by_condition(
     far = [_far_only(im, far_distance_m) for im in images if im.condition == far_condition]
     out[f"{far_condition}_far"] = average_precision(
         far, iou_threshold, interpolation=interpolation, score_threshold=score_threshold,
-        coco=coco)
+        coco=coco, protocol=protocol)
     return out
 
 
@@ -341,7 +355,7 @@ DISTANCE_BINS: dict[str, tuple[float, float]] = {
     "distance_0-4m": (0.0, 4.0), "distance_4-8m": (4.0, 8.0), "distance_8m+": (8.0, math.inf)}
 # Caltech's evaluation keeps detections within a range expanded by this factor around a height
 # bin, so that a detection slightly outside the bin can still match a person inside it.
-HEIGHT_BIN_DETECTION_MARGIN = 1.25
+HEIGHT_BIN_DETECTION_MARGIN = HEIGHT_MARGIN
 
 
 def _in_height_bin(im: ImageResult, lo: float, hi: float) -> ImageResult:
@@ -374,17 +388,18 @@ def evaluate_by_size(
     *,
     interpolation: str = "all-point",
     score_threshold: float = 0.5,
+    protocol: CaltechProtocol | None = None,
 ) -> dict[str, APResult]:
     """The metrics per person box height (`HEIGHT_BINS`, fractions of ``image_height``) and
     per distance (`DISTANCE_BINS`, metres; needs ``gt_distances``). In each bin, people outside
-    it are ignored (neither rewarded nor penalised)."""
+    it are ignored (neither rewarded nor penalised); ``protocol`` as in `average_precision`."""
     out: dict[str, APResult] = {}
     for key, (lo, hi) in HEIGHT_BINS.items():
         binned = [_in_height_bin(im, lo * image_height, hi * image_height) for im in images]
         out[key] = average_precision(binned, iou_threshold, interpolation=interpolation,
-                                     score_threshold=score_threshold)
+                                     score_threshold=score_threshold, protocol=protocol)
     for key, (lo, hi) in DISTANCE_BINS.items():
         binned = [_in_distance_bin(im, lo, hi) for im in images]
         out[key] = average_precision(binned, iou_threshold, interpolation=interpolation,
-                                     score_threshold=score_threshold)
+                                     score_threshold=score_threshold, protocol=protocol)
     return out

@@ -46,6 +46,7 @@ from adafuse.core.errors import AdafuseError
 from adafuse.core.files import read_json, write_json
 from adafuse.data.annotations import load_dataset_index
 from adafuse.data.corruptions import CORRUPTIONS, SEVERITIES, FrameCorruption
+from adafuse.engine.caltech import CaltechProtocol, protocol_record
 from adafuse.engine.evaluate import evaluate_runs
 from adafuse.engine.metrics import json_ready
 from adafuse.engine.robustness_plan import (
@@ -82,7 +83,7 @@ def _run_fingerprint(run: Path) -> list[Any]:
 
 
 def _cell_digest(cell: Cell, group: BenchGroup, *, data: Path, max_images: int | None,
-                 seed: int, variants: bool) -> str:
+                 seed: int, variants: bool, protocol: CaltechProtocol | None = None) -> str:
     spec = CORRUPTIONS.get(cell.corruption)
     payload = {
         "version": CELL_VERSION, "cell": cell.key, "data": str(Path(data).resolve()),
@@ -91,18 +92,21 @@ def _cell_digest(cell: Cell, group: BenchGroup, *, data: Path, max_images: int |
         "params": repr(spec.params) if spec else None,
         "dropout": [DROPOUT_FRACTIONS, DROPOUT_STRETCHES] if cell.kind == "dropout" else None,
     }
+    if protocol is not None:  # (absent for adafuse's matching: earlier cells keep their digest)
+        payload["protocol"] = protocol_record(protocol)
     return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def _evaluate_cell(cell: Cell, group: BenchGroup, *, data: Path, max_images: int | None,
-                   seed: int, device: str, progress: bool, variants: bool) -> dict[str, Any]:
+                   seed: int, device: str, progress: bool, variants: bool,
+                   protocol: CaltechProtocol | None = None) -> dict[str, Any]:
     corruption = (FrameCorruption(name=cell.corruption, severity=int(cell.severity or 0),
                                   seed=seed) if cell.kind == "image" else None)
     drops = sensor_drops(cell, group.modalities, seed=seed)
     start = time.perf_counter()
     report, _ = evaluate_runs(list(group.runs), data=data, split="test", drops=drops,
                               device=device, max_images=max_images, progress=progress,
-                              variants=variants, corruption=corruption)
+                              variants=variants, corruption=corruption, protocol=protocol)
     methods = {}
     for name, entry in report["methods"].items():
         table, table04 = entry["iou_0.6"], entry["iou_0.4"]
@@ -157,6 +161,7 @@ def run_robustness(
     device: str = "auto",
     progress: bool = True,
     variants: bool = True,
+    protocol: CaltechProtocol | None = None,
     log: Callable[[str], None] = print,
 ) -> RobustnessResult:
     """Evaluate every method of ``bench`` (benchmark.json) on the test split clean and under
@@ -171,6 +176,8 @@ def run_robustness(
             ``budget_minutes`` is 0.
         seed: seeds the corruptions and the dropout stretches.
         variants: also MoDE's gate used hard (``<run>/switching``).
+        protocol: every cell matched by the Caltech toolbox's rules
+            (`adafuse.engine.caltech`) instead of adafuse's.
     """
     started = time.perf_counter()
     bench = Path(bench).resolve()
@@ -204,7 +211,8 @@ def run_robustness(
         frames, frames_note = test_frames, "every test frame (no budget)"
     limit = None if frames >= test_frames else frames
     write_json(settings_path, {"bench": str(bench), "frames": frames, "frames_note": frames_note,
-                               "test_frames": test_frames, "budget_minutes": budget_minutes})
+                               "test_frames": test_frames, "budget_minutes": budget_minutes,
+                               "protocol": protocol_record(protocol)})
     log(f"{frames} of {test_frames} test frames per cell, evenly spaced ({frames_note}); "
         f"{sum(map(len, plans.values()))} cells in {len(groups)} groups")
 
@@ -213,7 +221,7 @@ def run_robustness(
         for cell in plans[g.key]:
             path = out / "cells" / g.key / f"{cell.key}.json"
             digest = _cell_digest(cell, g, data=data, max_images=limit, seed=seed,
-                                  variants=variants)
+                                  variants=variants, protocol=protocol)
             if path.is_file():
                 try:
                     old = json.loads(path.read_text())
@@ -231,7 +239,7 @@ def run_robustness(
     for g, cell, path, digest in todo:
         bar.set_postfix_str(f"{g.key} {cell.key}")
         result = _evaluate_cell(cell, g, data=data, max_images=limit, seed=seed, device=device,
-                                progress=progress, variants=variants)
+                                progress=progress, variants=variants, protocol=protocol)
         result["digest"] = digest
         path.parent.mkdir(parents=True, exist_ok=True)
         write_json(path, result)
