@@ -22,6 +22,7 @@ from adafuse.core.errors import AdafuseError
 from . import (
     benchmark,
     check_data,
+    compare,
     convert,
     demo,
     detect,
@@ -34,8 +35,8 @@ from . import (
     train_fusion,
 )
 
-COMMANDS = (demo, synth, train_expert, train_fusion, evaluate, benchmark, robustness, plot,
-            convert, check_data, detect, export)
+COMMANDS = (demo, synth, train_expert, train_fusion, evaluate, benchmark, compare, robustness,
+            plot, convert, check_data, detect, export)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -53,7 +53,8 @@ def add_command(sub: argparse._SubParsersAction, name: str, doc: str | None
     """The subcommand ``name`` documented by its module's docstring ``doc``: the first
     paragraph is its line in ``adafuse --help``, the rest its ``--help`` description."""
     summary, _, description = (doc or "").strip().partition("\n\n")
-    return sub.add_parser(name, help=" ".join(summary.split()),
+    # argparse %-formats an action's help (not a description): a literal % is written %%.
+    return sub.add_parser(name, help=" ".join(summary.split()).replace("%", "%%"),
                           description=" ".join(description.split()) or None,
                           formatter_class=HelpFormatter)
 

@@ -28,7 +28,7 @@ from adafuse.engine.matching import (
     precision_recall_curve,
 )
 
-__all__ = ["Row", "format_table", "table_rows", "write_reports"]
+__all__ = ["Row", "format_table", "frames_as_images", "method_keys", "table_rows", "write_reports"]
 
 IOUS = (0.6, 0.4)
 METRICS = ("ap", "recall", "eer")
@@ -58,7 +58,7 @@ class Row:
         return float(xs.mean()), float(xs.std(ddof=1)) if xs.size > 1 else math.nan
 
 
-def _method_keys(modalities: Sequence[str]) -> list[tuple[str, str, str]]:
+def method_keys(modalities: Sequence[str]) -> list[tuple[str, str, str]]:
     """(input, method, report key) in the paper's row order."""
     rows = [(set_name([m]), "expert", f"expert:{m}") for m in modalities]
     for mods in fusion_sets(modalities):
@@ -78,7 +78,7 @@ def table_rows(reports: Mapping[str, Mapping[str, Any]], modalities: Sequence[st
     rows = []
     for arch in archs:
         mine = [r for k, r in reports.items() if k.split("/", 1)[1] == arch]
-        for inp, method, key in _method_keys(modalities):
+        for inp, method, key in method_keys(modalities):
             entries = [r["methods"][key] for r in mine if key in r["methods"]]
             if not entries:
                 continue
@@ -245,8 +245,8 @@ def write_reports(out: str | Path, rows: Sequence[Row], *, header: Sequence[str]
     return [out / n for n in ("results.md", "results.json", "results.csv", "index.html")]
 
 
-def _frames_as_images(frames: Sequence[dict[str, Any]], annotations: dict[str, Any],
-                      scale: float) -> list[Any]:
+def frames_as_images(frames: Sequence[dict[str, Any]], annotations: dict[str, Any],
+                     scale: float) -> list[ImageResult]:
     """`ImageResult`s from one method's per-frame records (boxes in the evaluated image,
     i.e. times ``scale``) and the dataset's COCO ground truth (original pixels)."""
     gts: dict[int, list[dict[str, Any]]] = {}
@@ -268,7 +268,7 @@ def _frames_as_images(frames: Sequence[dict[str, Any]], annotations: dict[str, A
 def pr_curve(frames: Sequence[dict[str, Any]], annotations: dict[str, Any], scale: float,
              iou: float = 0.6) -> tuple[np.ndarray, np.ndarray, float]:
     """(recall, precision, all-point AP) of one method's per-frame records."""
-    m = match_detections(_frames_as_images(frames, annotations, scale), iou)
+    m = match_detections(frames_as_images(frames, annotations, scale), iou)
     precision, recall, _ = precision_recall_curve(m.outcome, m.scores, int(m.num_gt.sum()),
                                                   m.order)
     return recall, precision, interpolated_ap(precision, recall)
@@ -290,7 +290,7 @@ def write_figures(result: Any, out: Path, *, log: Callable[[str], None] = print
     ann = load_dataset_index(Path(cfg.data))
     figures: list[tuple[str, str]] = []
     where = f"seed {group['seed']}, {group['arch']}"
-    keys = [(inp, method, key) for inp, method, key in _method_keys(cfg.modalities)
+    keys = [(inp, method, key) for inp, method, key in method_keys(cfg.modalities)
             if key in frames]
     for mods in fusion_sets(cfg.modalities):
         name = set_name(mods)
