@@ -24,7 +24,7 @@ from adafuse.engine.robustness_plan import (
     resolve_corruptions,
     sensor_drops,
 )
-from adafuse.engine.robustness_report import robustness_metrics
+from adafuse.engine.robustness_report import mean_over_all_cells, robustness_metrics
 from adafuse.engine.train_expert import build_train_config, train_expert
 from adafuse.engine.train_fusion import build_fusion_config, train_fusion
 
@@ -43,6 +43,18 @@ def test_metrics_on_hand_numbers():
     assert m["mPC"] == pytest.approx(0.2) and m["rPC"] == pytest.approx(0.5)
     m = robustness_metrics(0.0, {"a": {1: 0.0}})
     assert m["mPC"] == 0.0 and math.isnan(m["rPC"])
+
+
+def test_the_mean_over_corruptions_and_missing_sensors_together():
+    corrupted = {"a": {1: 0.4, 2: 0.2}, "b": {1: 0.3}}
+    # A late fusion that detects nothing with depth gone, and the same with RGB on stretches.
+    metrics = {"P": 0.5, "mPC": 0.3, "missing_depth": 0.0, "mean_dropout_rgb": 0.25}
+    # (0.3 + 0.3 + 0.0 + 0.25) / 4: each corruption and each missing-sensor entry once.
+    assert mean_over_all_cells(corrupted, metrics) == pytest.approx(0.2125)
+    # Without missing-sensor cells it is mPC; undefined entries are left out.
+    assert mean_over_all_cells(corrupted, {"P": 0.5}) == pytest.approx(0.3)
+    assert mean_over_all_cells({"a": {1: float("nan")}}, {"missing_rgb": 0.6}) == \
+        pytest.approx(0.6)
 
 
 def test_parse_severities():

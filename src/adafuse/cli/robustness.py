@@ -98,12 +98,12 @@ def run(args: argparse.Namespace) -> int:
                          progress=not args.quiet, variants=not args.no_switching,
                          protocol=protocol_from_args(args))
     width = max((len(k) for k in res.summary), default=6) + 2
-    print("method".ljust(width) + f"{'P':>7s}{'mPC':>7s}{'rPC':>7s}")
+    print("method".ljust(width) + f"{'P':>7s}{'mPC':>7s}{'rPC':>7s}{'mAll':>7s}")
     for label, s in res.summary.items():
         m = s["metrics"]
         print(label.ljust(width) + "".join(
             f"{'n/a' if v is None or v != v else f'{100 * v:.1f}':>7s}"
-            for v in (m.get("P"), m.get("mPC"), m.get("rPC"))))
+            for v in (m.get("P"), m.get("mPC"), m.get("rPC"), m.get("mAll"))))
     frames = (f"all {res.test_frames}" if res.max_images is None
               else f"{res.max_images} of {res.test_frames}")
     print(f"({frames} test frames per cell; {len(res.computed)} cells computed, "

@@ -71,6 +71,18 @@ def collect_tables(groups: Sequence[BenchGroup], plans: Mapping[str, list[Cell]]
     return {"methods": methods, "cells": cells, "frames": frames}
 
 
+def mean_over_all_cells(corrupted: Mapping[str, Mapping[int, float]],
+                        metrics: Mapping[str, float]) -> float:
+    """The mean AP over corruptions and missing sensors together: each corruption's mean over
+    its severities, each ``missing_<x>`` AP and each ``dropout_<x>``'s mean over severities
+    (``metrics["mean_dropout_<x>"]``), every one weighing the same (undefined APs left out). A
+    robot loses a sensor as often as it sees fog: a fusion that detects nothing with a sensor
+    unplugged scores 0 there, which mPC does not show."""
+    values = [_nanmean(list(by_severity.values())) for by_severity in corrupted.values()]
+    values += [v for k, v in metrics.items() if k.startswith(("missing_", "mean_dropout_"))]
+    return _nanmean(values)
+
+
 def _ap(entry: Mapping[str, Any] | None) -> float:
     if entry is None or entry.get("ap") is None:
         return float("nan")
@@ -106,6 +118,7 @@ def summarize_methods(tables: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
                     dropout.setdefault(c.corruption, []).append(_ap(by_cell[key]))
             for name, aps in dropout.items():
                 m[f"mean_{name}"] = _nanmean(aps)
+            m["mAll"] = mean_over_all_cells(image, m)
             per_seed[gkey] = m
         keys = list(dict.fromkeys(k for m in per_seed.values() for k in m))
         metrics = {k: _nanmean([m.get(k, float("nan")) for m in per_seed.values()])
@@ -193,11 +206,13 @@ def _markdown(meta: Mapping[str, Any], cells: Mapping[str, Cell],
         "of the mean over severities (Michaelis et al. 2019); rPC = mPC / P. Flow is "
         "recomputed from the corrupted RGB. Missing-sensor columns (not in mPC): `missing_x` "
         "= sensor x absent on every frame, `dropout_x` = mean over severities of x absent on "
-        "random stretches. With several seeds: mean (± std over seeds).", "",
+        "random stretches. mAll = the mean over the corruptions (each over its severities) and "
+        "the missing-sensor columns together, each weighing the same. With several seeds: mean "
+        "(± std over seeds).", "",
     ]
     if not summary:
         return "\n".join([*lines, "(no methods)", ""])
-    cols = ["P", "mPC", "rPC", "mPC_rgb", "mPC_depth"]
+    cols = ["P", "mPC", "rPC", "mAll", "mPC_rgb", "mPC_depth"]
     cols += sorted({k for s in summary.values() for k in s["metrics"]
                     if k.startswith(("missing_", "mean_dropout_"))})
     cols = [c for c in cols if any(c in s["metrics"] for s in summary.values())]
