@@ -92,17 +92,19 @@ GOOGLENET_EXPECTED = {
 }  # fmt: skip
 
 
+@pytest.mark.parametrize("arch", ["googlenet-xxs", "googlenet-xxs-bn-align"])
 @pytest.mark.parametrize("size", list(GOOGLENET_EXPECTED))
-def test_googlenet_xxs_layer_shapes(size):
+def test_googlenet_xxs_layer_shapes(size, arch):
     h, w = size
-    net = build_expert("googlenet-xxs").backbone
+    net = build_expert(arch).backbone
     shapes = _shapes(net, GOOGLENET_LAYERS, torch.zeros(1, 3, h, w))
     for name, chw in zip(GOOGLENET_LAYERS, GOOGLENET_EXPECTED[size], strict=True):
         assert shapes[name] == (1, *chw), name
 
 
-def test_inception_branch_widths_and_true_5x5():
-    net = build_expert("googlenet-xxs").backbone
+@pytest.mark.parametrize("arch", ["googlenet-xxs", "googlenet-xxs-bn-align"])
+def test_inception_branch_widths_and_true_5x5(arch):
+    net = build_expert(arch).backbone
     assert net.inception3a.branch5[1][0].kernel_size == (5, 5)
     m = net.inception4a
     assert m.branch1[0].out_channels == 192
@@ -129,7 +131,7 @@ def _proposals(h: int, w: int, n: int, seed: int) -> torch.Tensor:
 @pytest.mark.parametrize(
     ("arch", "feature_shape"),
     [("cifarnet", (64, 6, 6)), ("cifarnet-bn", (64, 6, 6)), ("cifarnet-bn-align", (64, 6, 6)),
-     ("googlenet-xxs", (128, 6, 6))]
+     ("googlenet-xxs", (128, 6, 6)), ("googlenet-xxs-bn-align", (128, 6, 6))]
 )
 @pytest.mark.parametrize("in_channels", [3, 6])
 def test_expert_outputs(arch, feature_shape, in_channels):
@@ -284,12 +286,13 @@ def test_head_scale_must_match_backbone_stride():
 
 def test_unknown_architecture_names_the_choices():
     with pytest.raises(ValueError, match="'cifarnet', 'cifarnet-bn', 'cifarnet-bn-align', "
-                       "'googlenet-xxs'") as err:
+                       "'googlenet-xxs', 'googlenet-xxs-bn-align'") as err:
         build_expert("resnet")
     assert "resnet" in str(err.value)
     assert isinstance(err.value, UnknownArchitectureError)
     assert isinstance(err.value, AdafuseError)
-    assert set(ARCHITECTURES) == {"cifarnet", "cifarnet-bn", "cifarnet-bn-align", "googlenet-xxs"}
+    assert set(ARCHITECTURES) == {"cifarnet", "cifarnet-bn", "cifarnet-bn-align", "googlenet-xxs",
+                                  "googlenet-xxs-bn-align"}
 
 
 def test_detect_limits_and_nms():
@@ -376,3 +379,19 @@ def test_detect_clips_to_each_images_own_size():
     dets = model.detect(images, [box, box], score_threshold=0.0, image_sizes=[(96, 128), (80, 100)])
     torch.testing.assert_close(dets[0].boxes, box)
     torch.testing.assert_close(dets[1].boxes, torch.tensor([[60.0, 40.0, 100.0, 80.0]]))
+
+
+def test_googlenet_xxs_bn_variant_layers():
+    """Every conv of the BN variant is bias-free and followed by BN (eps 0.001); no LRN; the
+    same parameter count as the paper variant less the conv biases plus the BN affines."""
+    bn = build_expert("googlenet-xxs-bn-align")
+    paper = build_expert("googlenet-xxs")
+    convs = [m for m in bn.backbone.modules() if isinstance(m, torch.nn.Conv2d)]
+    norms = [m for m in bn.backbone.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    assert len(convs) == len(norms) == 3 + 3 * 6  # the stem, and 6 in each inception
+    assert all(c.bias is None for c in convs) and all(n.eps == 0.001 for n in norms)
+    assert not any(isinstance(m, torch.nn.LocalResponseNorm) for m in bn.backbone.modules())
+    assert bn.head.pooling == "align" and paper.head.pooling == "max"
+    count = lambda m: sum(p.numel() for p in m.backbone.parameters())  # noqa: E731
+    extra = sum(2 * c.out_channels - c.out_channels for c in convs)  # BN weight+bias - bias
+    assert count(bn) == count(paper) + extra

@@ -112,6 +112,8 @@ ARCH_SOLVER_DEFAULTS: dict[str, dict[str, float]] = {
                           "first_conv_lr_mult": 1.0},
     "googlenet-xxs": {"weight_decay": 0.0002, "lr_step": 30000, "lr_gamma": 0.96,
                       "first_conv_lr_mult": 1.0},
+    "googlenet-xxs-bn-align": {"weight_decay": 0.0002, "lr_step": 30000, "lr_gamma": 0.96,
+                               "first_conv_lr_mult": 1.0},
 }
 # The named training recipes (settings the user did not give come from the recipe, then from
 # the architecture's defaults above).

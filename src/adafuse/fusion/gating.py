@@ -158,7 +158,8 @@ class GoogLeNetGate(nn.Module):
 # CifarNet-BN experts give the same (64, 6, 6) maps per region as CifarNet: the same gate.
 GATES: dict[str, type[nn.Module]] = {"cifarnet": CifarNetGate, "cifarnet-bn": CifarNetGate,
                                      "cifarnet-bn-align": CifarNetGate,
-                                     "googlenet-xxs": GoogLeNetGate}
+                                     "googlenet-xxs": GoogLeNetGate,
+                                     "googlenet-xxs-bn-align": GoogLeNetGate}
 
 
 def build_gate(arch: str, num_experts: int, feature_channels: int, pool_size: int = 6,

@@ -13,10 +13,16 @@ from .expert import (
     build_cifarnet_bn_expert,
     build_cifarnet_expert,
     build_expert,
+    build_googlenet_xxs_bn_align_expert,
     build_googlenet_xxs_expert,
 )
 from .fast_rcnn import POOLINGS, FastRCNNHead, HeadOutput
-from .googlenet_xxs import GOOGLENET_XXS_STRIDE, GoogLeNetXXSBackbone, Inception
+from .googlenet_xxs import (
+    GOOGLENET_XXS_STRIDE,
+    GoogLeNetXXSBackbone,
+    GoogLeNetXXSBNBackbone,
+    Inception,
+)
 from .losses import FastRCNNLoss, fast_rcnn_loss
 
 __all__ = [
@@ -30,6 +36,7 @@ __all__ = [
     "FastRCNNExpert",
     "FastRCNNHead",
     "FastRCNNLoss",
+    "GoogLeNetXXSBNBackbone",
     "GoogLeNetXXSBackbone",
     "HeadOutput",
     "Inception",
@@ -39,6 +46,7 @@ __all__ = [
     "build_cifarnet_bn_expert",
     "build_cifarnet_expert",
     "build_expert",
+    "build_googlenet_xxs_bn_align_expert",
     "build_googlenet_xxs_expert",
     "fast_rcnn_loss",
 ]

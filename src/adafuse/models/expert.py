@@ -18,7 +18,7 @@ from ..core.errors import AdafuseError
 from ..ops.boxes import BoxCoder, Detections, postprocess_detections
 from .cifarnet import CifarNetBackbone, CifarNetBNBackbone
 from .fast_rcnn import FastRCNNHead
-from .googlenet_xxs import GoogLeNetXXSBackbone
+from .googlenet_xxs import GoogLeNetXXSBackbone, GoogLeNetXXSBNBackbone
 
 __all__ = [
     "ARCHITECTURES",
@@ -29,6 +29,7 @@ __all__ = [
     "build_cifarnet_bn_expert",
     "build_cifarnet_expert",
     "build_expert",
+    "build_googlenet_xxs_bn_align_expert",
     "build_googlenet_xxs_expert",
 ]
 
@@ -290,16 +291,11 @@ def build_cifarnet_bn_align_expert(
     return _with_linear_head(backbone, fc_dropout, relu_dropout, num_classes, pooling="align")
 
 
-def build_googlenet_xxs_expert(
-    in_channels: int = 3,
-    fc_dropout: float = 0.7,
-    relu_dropout: float = 0.0,
-    num_classes: int = 2,
-) -> FastRCNNExpert:
-    """GoogLeNet-xxs expert: RoI pool 6x6 of inception 4a (512 ch) at 1/16 -> conv 1x1/128 +
-    ReLU -> FC 1024 + ReLU -> dropout 0.7 -> class (2) and box (8) FC."""
-    backbone = GoogLeNetXXSBackbone(in_channels=in_channels, relu_dropout=relu_dropout)
-    head = FastRCNNHead(
+def _googlenet_head(backbone: nn.Module, fc_dropout: float, relu_dropout: float,
+                    num_classes: int, pooling: str) -> FastRCNNHead:
+    """GoogLeNet-xxs's head: RoI pool 6x6 at 1/16 -> conv 1x1/128 + ReLU -> FC 1024 + ReLU ->
+    dropout -> class and box FC."""
+    return FastRCNNHead(
         backbone.out_channels,
         spatial_scale=1.0 / backbone.stride,
         pool_size=6,
@@ -308,8 +304,35 @@ def build_googlenet_xxs_expert(
         fc_dropout=fc_dropout,
         relu_dropout=relu_dropout,
         num_classes=num_classes,
+        pooling=pooling,
     )
-    return FastRCNNExpert(backbone, head)
+
+
+def build_googlenet_xxs_expert(
+    in_channels: int = 3,
+    fc_dropout: float = 0.7,
+    relu_dropout: float = 0.0,
+    num_classes: int = 2,
+) -> FastRCNNExpert:
+    """GoogLeNet-xxs expert as in the paper: RoI max pool 6x6 of inception 4a (512 ch) at 1/16
+    -> conv 1x1/128 + ReLU -> FC 1024 + ReLU -> dropout 0.7 -> class (2) and box (8) FC."""
+    backbone = GoogLeNetXXSBackbone(in_channels=in_channels, relu_dropout=relu_dropout)
+    return FastRCNNExpert(
+        backbone, _googlenet_head(backbone, fc_dropout, relu_dropout, num_classes, "max"))
+
+
+def build_googlenet_xxs_bn_align_expert(
+    in_channels: int = 3,
+    fc_dropout: float = 0.7,
+    relu_dropout: float = 0.0,
+    num_classes: int = 2,
+) -> FastRCNNExpert:
+    """GoogLeNet-xxs with batch normalisation (`GoogLeNetXXSBNBackbone`) and RoI Align 6x6
+    instead of RoI max pooling; the paper's head otherwise, so the gate reads the same
+    (128, 6, 6) maps per region."""
+    backbone = GoogLeNetXXSBNBackbone(in_channels=in_channels, relu_dropout=relu_dropout)
+    return FastRCNNExpert(
+        backbone, _googlenet_head(backbone, fc_dropout, relu_dropout, num_classes, "align"))
 
 
 ARCHITECTURES: dict[str, Callable[..., FastRCNNExpert]] = {
@@ -317,6 +340,7 @@ ARCHITECTURES: dict[str, Callable[..., FastRCNNExpert]] = {
     "cifarnet-bn": build_cifarnet_bn_expert,
     "cifarnet-bn-align": build_cifarnet_bn_align_expert,
     "googlenet-xxs": build_googlenet_xxs_expert,
+    "googlenet-xxs-bn-align": build_googlenet_xxs_bn_align_expert,
 }
 
 

@@ -12,6 +12,11 @@ These are the layers before the first auxiliary classifier ("softmax0")::
 Pooling rounds sizes up as Caffe does (``ceil_mode=True``). Overall stride 2*2*2*2 = 16; an
 input of 480 x 640 gives a 30 x 40 map. The 5x5 branch really is 5x5 (torchvision's GoogLeNet
 uses 3x3 there; the Caffe model the paper used does not).
+
+`GoogLeNetXXSBNBackbone` is the same network with batch normalisation after every convolution
+(conv without bias -> BN -> ReLU, as torchvision's GoogLeNet builds its layers) and without
+the stem's two LRN layers, which normalisation replaces: the default recipe's variant, as
+CifarNet-BN is CifarNet's.
 """
 
 from __future__ import annotations
@@ -21,13 +26,23 @@ from torch import Tensor, nn
 
 from .cifarnet import CIFARNET_STRIDE
 
-__all__ = ["GOOGLENET_XXS_STRIDE", "ConvReLU", "GoogLeNetXXSBackbone", "Inception"]
+__all__ = [
+    "GOOGLENET_XXS_STRIDE",
+    "ConvReLU",
+    "GoogLeNetXXSBNBackbone",
+    "GoogLeNetXXSBackbone",
+    "Inception",
+]
+
+# torchvision's GoogLeNet uses eps 0.001 (the TensorFlow value its weights were trained with).
+BN_EPS = 0.001
 
 GOOGLENET_XXS_STRIDE = CIFARNET_STRIDE
 
 
 class ConvReLU(nn.Sequential):
-    """Conv2d -> ReLU -> Dropout(relu_dropout) (identity at p = 0; used in training stage 2)."""
+    """Conv2d -> [BatchNorm2d] -> ReLU -> Dropout(relu_dropout) (identity at p = 0; used in
+    training stage 2). With ``batch_norm`` the convolution has no bias (BN's shift is one)."""
 
     def __init__(
         self,
@@ -37,12 +52,12 @@ class ConvReLU(nn.Sequential):
         stride: int = 1,
         padding: int = 0,
         relu_dropout: float = 0.0,
+        batch_norm: bool = False,
     ) -> None:
-        super().__init__(
-            nn.Conv2d(in_channels, out_channels, kernel_size, stride=stride, padding=padding),
-            nn.ReLU(inplace=True),
-            nn.Dropout(relu_dropout),
-        )
+        conv = nn.Conv2d(in_channels, out_channels, kernel_size, stride=stride,
+                         padding=padding, bias=not batch_norm)
+        norm = [nn.BatchNorm2d(out_channels, eps=BN_EPS)] if batch_norm else []
+        super().__init__(conv, *norm, nn.ReLU(inplace=True), nn.Dropout(relu_dropout))
 
 
 class Inception(nn.Module):
@@ -62,21 +77,22 @@ class Inception(nn.Module):
         c5: int,
         pool_proj: int,
         relu_dropout: float = 0.0,
+        batch_norm: bool = False,
     ) -> None:
         super().__init__()
-        p = relu_dropout
-        self.branch1 = ConvReLU(in_channels, c1, 1, relu_dropout=p)
+        kw = {"relu_dropout": relu_dropout, "batch_norm": batch_norm}
+        self.branch1 = ConvReLU(in_channels, c1, 1, **kw)
         self.branch3 = nn.Sequential(
-            ConvReLU(in_channels, c3_reduce, 1, relu_dropout=p),
-            ConvReLU(c3_reduce, c3, 3, padding=1, relu_dropout=p),
+            ConvReLU(in_channels, c3_reduce, 1, **kw),
+            ConvReLU(c3_reduce, c3, 3, padding=1, **kw),
         )
         self.branch5 = nn.Sequential(
-            ConvReLU(in_channels, c5_reduce, 1, relu_dropout=p),
-            ConvReLU(c5_reduce, c5, 5, padding=2, relu_dropout=p),
+            ConvReLU(in_channels, c5_reduce, 1, **kw),
+            ConvReLU(c5_reduce, c5, 5, padding=2, **kw),
         )
         self.branch_pool = nn.Sequential(
             nn.MaxPool2d(3, stride=1, padding=1, ceil_mode=True),
-            ConvReLU(in_channels, pool_proj, 1, relu_dropout=p),
+            ConvReLU(in_channels, pool_proj, 1, **kw),
         )
         self.out_channels = c1 + c3 + c5 + pool_proj
 
@@ -138,5 +154,54 @@ class GoogLeNetXXSBackbone(nn.Module):
         """(B, in_channels, H, W) float -> (B, 512, H', W') with H' ~= H/16."""
         x = self.norm1(self.pool1(self.conv1(x)))
         x = self.pool2(self.norm2(self.conv2(self.conv2_reduce(x))))
+        x = self.inception3b(self.inception3a(x))
+        return self.inception4a(self.pool3(x))
+
+
+class GoogLeNetXXSBNBackbone(nn.Module):
+    """GoogLeNet-xxs with batch normalisation: (B, in_channels, H, W) -> (B, 512, ~H/16,
+    ~W/16).
+
+    The layers of `GoogLeNetXXSBackbone` (the same names, kernels and widths, the 5x5 branch
+    5x5), each convolution followed by BN (eps 0.001); no LRN. Normalised layers train from
+    scratch at AdamW's learning rates without Caffe's bias 0.2 trick, and BN makes the input
+    scale irrelevant. Module names follow the paper variant's, so that a mapping from
+    torchvision's ImageNet GoogLeNet (whose layers are conv -> BN -> ReLU too) is one table.
+
+    Args:
+        in_channels: input channels.
+        relu_dropout: dropout after every ReLU (stage 2 sets 0.1).
+
+    Attributes:
+        out_channels: 512.
+        stride: 16.
+    """
+
+    out_channels = 512
+    stride = GOOGLENET_XXS_STRIDE
+
+    def __init__(self, in_channels: int = 3, relu_dropout: float = 0.0) -> None:
+        super().__init__()
+        if in_channels < 1:
+            raise ValueError(f"in_channels must be positive, got {in_channels}")
+        kw = {"relu_dropout": relu_dropout, "batch_norm": True}
+        self.in_channels = in_channels
+        self.conv1 = ConvReLU(in_channels, 64, 7, stride=2, padding=3, **kw)
+        self.pool1 = nn.MaxPool2d(3, stride=2, ceil_mode=True)
+        self.conv2_reduce = ConvReLU(64, 64, 1, **kw)
+        self.conv2 = ConvReLU(64, 192, 3, padding=1, **kw)
+        self.pool2 = nn.MaxPool2d(3, stride=2, ceil_mode=True)
+        self.inception3a = Inception(192, 64, 96, 128, 16, 32, 32, **kw)
+        self.inception3b = Inception(256, 128, 128, 192, 32, 96, 64, **kw)
+        self.pool3 = nn.MaxPool2d(3, stride=2, ceil_mode=True)
+        self.inception4a = Inception(480, 192, 96, 208, 16, 48, 64, **kw)
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_in", nonlinearity="relu")
+
+    def forward(self, x: Tensor) -> Tensor:
+        """(B, in_channels, H, W) float -> (B, 512, H', W') with H' ~= H/16."""
+        x = self.pool1(self.conv1(x))
+        x = self.pool2(self.conv2(self.conv2_reduce(x)))
         x = self.inception3b(self.inception3a(x))
         return self.inception4a(self.pool3(x))
