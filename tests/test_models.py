@@ -383,15 +383,40 @@ def test_detect_clips_to_each_images_own_size():
 
 def test_googlenet_xxs_bn_variant_layers():
     """Every conv of the BN variant is bias-free and followed by BN (eps 0.001); no LRN; the
-    same parameter count as the paper variant less the conv biases plus the BN affines."""
+    head's 1x1/128 conv sits at the end of the backbone; the same parameters as the paper
+    variant less the conv biases plus the BN affines."""
     bn = build_expert("googlenet-xxs-bn-align")
     paper = build_expert("googlenet-xxs")
-    convs = [m for m in bn.backbone.modules() if isinstance(m, torch.nn.Conv2d)]
-    norms = [m for m in bn.backbone.modules() if isinstance(m, torch.nn.BatchNorm2d)]
-    assert len(convs) == len(norms) == 3 + 3 * 6  # the stem, and 6 in each inception
+    convs = [m for m in bn.modules() if isinstance(m, torch.nn.Conv2d)]
+    norms = [m for m in bn.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    assert len(convs) == len(norms) == 3 + 3 * 6 + 1  # stem, 6 per inception, reduce
     assert all(c.bias is None for c in convs) and all(n.eps == 0.001 for n in norms)
-    assert not any(isinstance(m, torch.nn.LocalResponseNorm) for m in bn.backbone.modules())
+    assert not any(isinstance(m, torch.nn.LocalResponseNorm) for m in bn.modules())
+    assert bn.backbone.reduce[0].out_channels == 128 and bn.backbone.out_channels == 128
+    assert isinstance(bn.head.conv, torch.nn.Identity)
     assert bn.head.pooling == "align" and paper.head.pooling == "max"
-    count = lambda m: sum(p.numel() for p in m.backbone.parameters())  # noqa: E731
-    extra = sum(2 * c.out_channels - c.out_channels for c in convs)  # BN weight+bias - bias
-    assert count(bn) == count(paper) + extra
+    count = lambda m: sum(p.numel() for p in m.parameters())  # noqa: E731
+    assert count(bn) == count(paper) + sum(c.out_channels for c in convs)
+
+
+def test_hidden_layer_on_align_maps_matches_pooling_then_fc():
+    """Above DEDUP_MIN_REGIONS windows, eval mode computes GoogLeNet-xxs-BN's FC 1024 through
+    the separable table; it must give the logits and deltas of pooling then the FC."""
+    torch.manual_seed(0)
+    model = build_expert("googlenet-xxs-bn-align").eval()
+    fmap = torch.rand(1, 128, 9, 12)
+    boxes = _proposals(144, 192, 3000, 5)
+    head = model.head
+    assert head._hidden_layer_on_maps() is head.fc[1]
+    with torch.no_grad():
+        fast = head(fmap, [boxes])
+        parts = [head(fmap, [boxes[i:i + 1000]]) for i in range(0, 3000, 1000)]
+    assert fast.feature_rows is not None
+    torch.testing.assert_close(fast.class_logits, torch.cat([o.class_logits for o in parts]),
+                               rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(fast.box_deltas, torch.cat([o.box_deltas for o in parts]),
+                               rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(fast.features[fast.feature_rows],
+                               torch.cat([o.features for o in parts]), rtol=1e-4, atol=1e-4)
+    # The paper variant (conv after pooling) keeps the generic path.
+    assert build_expert("googlenet-xxs").head._hidden_layer_on_maps() is None

@@ -292,14 +292,14 @@ def build_cifarnet_bn_align_expert(
 
 
 def _googlenet_head(backbone: nn.Module, fc_dropout: float, relu_dropout: float,
-                    num_classes: int, pooling: str) -> FastRCNNHead:
-    """GoogLeNet-xxs's head: RoI pool 6x6 at 1/16 -> conv 1x1/128 + ReLU -> FC 1024 + ReLU ->
-    dropout -> class and box FC."""
+                    num_classes: int, pooling: str, conv_channels: int | None) -> FastRCNNHead:
+    """GoogLeNet-xxs's head: RoI pool 6x6 at 1/16 -> [conv 1x1/``conv_channels`` + ReLU] ->
+    FC 1024 + ReLU -> dropout -> class and box FC."""
     return FastRCNNHead(
         backbone.out_channels,
         spatial_scale=1.0 / backbone.stride,
         pool_size=6,
-        conv_channels=128,
+        conv_channels=conv_channels,
         fc_dims=(1024,),
         fc_dropout=fc_dropout,
         relu_dropout=relu_dropout,
@@ -317,8 +317,8 @@ def build_googlenet_xxs_expert(
     """GoogLeNet-xxs expert as in the paper: RoI max pool 6x6 of inception 4a (512 ch) at 1/16
     -> conv 1x1/128 + ReLU -> FC 1024 + ReLU -> dropout 0.7 -> class (2) and box (8) FC."""
     backbone = GoogLeNetXXSBackbone(in_channels=in_channels, relu_dropout=relu_dropout)
-    return FastRCNNExpert(
-        backbone, _googlenet_head(backbone, fc_dropout, relu_dropout, num_classes, "max"))
+    return FastRCNNExpert(backbone, _googlenet_head(backbone, fc_dropout, relu_dropout,
+                                                    num_classes, "max", conv_channels=128))
 
 
 def build_googlenet_xxs_bn_align_expert(
@@ -327,12 +327,13 @@ def build_googlenet_xxs_bn_align_expert(
     relu_dropout: float = 0.0,
     num_classes: int = 2,
 ) -> FastRCNNExpert:
-    """GoogLeNet-xxs with batch normalisation (`GoogLeNetXXSBNBackbone`) and RoI Align 6x6
-    instead of RoI max pooling; the paper's head otherwise, so the gate reads the same
-    (128, 6, 6) maps per region."""
+    """GoogLeNet-xxs with batch normalisation (`GoogLeNetXXSBNBackbone`, which applies the 1x1/128
+    conv to the map before pooling) and RoI Align 6x6 instead of RoI max pooling -> FC 1024 +
+    ReLU -> dropout 0.7 -> class and box FC; the gate reads the same (128, 6, 6) maps per
+    region as the paper's."""
     backbone = GoogLeNetXXSBNBackbone(in_channels=in_channels, relu_dropout=relu_dropout)
-    return FastRCNNExpert(
-        backbone, _googlenet_head(backbone, fc_dropout, relu_dropout, num_classes, "align"))
+    return FastRCNNExpert(backbone, _googlenet_head(backbone, fc_dropout, relu_dropout,
+                                                    num_classes, "align", conv_channels=None))
 
 
 ARCHITECTURES: dict[str, Callable[..., FastRCNNExpert]] = {

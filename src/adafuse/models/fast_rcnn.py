@@ -268,8 +268,41 @@ class FastRCNNHead(nn.Module):
             offsets.append(offsets[-1] + len(t.order))
         rows = torch.cat([t.rows_of_windows + o for t, o in zip(tables, offsets, strict=True)])
         # One image (evaluation's case) needs no copy of its maps.
-        maps = pooled[0] if len(pooled) == 1 else torch.cat(pooled)
-        return self._outputs_of_rows(maps.to(feature_map.dtype), rows)
+        maps = (pooled[0] if len(pooled) == 1 else torch.cat(pooled)).to(feature_map.dtype)
+        hidden_layer = self._hidden_layer_on_maps()
+        if hidden_layer is None:
+            return self._outputs_of_rows(maps, rows)
+        hidden = torch.relu(torch.cat([
+            t.sum_over_bins_channels(self._bin_maps(hidden_layer, fmap[i:i + 1]))
+            for i, t in enumerate(tables)]) + hidden_layer.bias.to(fmap.dtype))
+        hidden = hidden.to(feature_map.dtype)
+        return HeadOutput(features=maps, class_logits=self.cls_score(hidden),
+                          box_deltas=self.bbox_pred(hidden), feature_rows=rows)
+
+    def _hidden_layer_on_maps(self) -> nn.Linear | None:
+        """The hidden FC layer when it reads the pooled maps directly (no 1x1 conv after
+        pooling, one hidden layer: flatten -> FC -> ReLU -> dropout), else None.
+
+        Such a layer's pre-activations are linear in the feature map, so RoI Align and the
+        layer swap: a 1x1 convolution of the map into K*P*P per-bin maps, then each window's
+        sum over its bins (`AlignWindowTable.sum_over_bins_channels`): per window P*W'*K
+        multiply-adds instead of C*P*P*K (GoogLeNet-xxs-BN at 320x240: 120 vs 4608 per
+        output)."""
+        layers = list(self.fc)
+        if (not isinstance(self.conv, nn.Identity) or len(layers) != 4
+                or not isinstance(layers[1], nn.Linear) or not isinstance(layers[2], nn.ReLU)):
+            return None
+        return layers[1]
+
+    def _bin_maps(self, layer: nn.Linear, feature_map: Tensor) -> Tensor:
+        """(K, P*P, H', W'): for each of the layer's K outputs and each bin (i, j), the 1x1
+        convolution of a (1, C, H', W') map with the layer's weights of that bin."""
+        c, p, _ = self.feature_shape
+        k = layer.out_features
+        filters = (layer.weight.detach().to(feature_map.dtype).reshape(k, c, p * p)
+                   .permute(0, 2, 1).reshape(k * p * p, c, 1, 1))
+        maps = nn.functional.conv2d(feature_map, filters)[0]
+        return maps.reshape(k, p * p, *feature_map.shape[-2:])
 
     def set_dropout(self, relu_p: float | None = None, fc_p: float | None = None) -> None:
         """Change dropout probabilities in place (None leaves a kind unchanged)."""

@@ -16,7 +16,8 @@ uses 3x3 there; the Caffe model the paper used does not).
 `GoogLeNetXXSBNBackbone` is the same network with batch normalisation after every convolution
 (conv without bias -> BN -> ReLU, as torchvision's GoogLeNet builds its layers) and without
 the stem's two LRN layers, which normalisation replaces: the default recipe's variant, as
-CifarNet-BN is CifarNet's.
+CifarNet-BN is CifarNet's. It also ends in the head's 1x1/128 conv (``reduce``), applied to
+the whole map before RoI pooling instead of to each pooled region; see there why.
 """
 
 from __future__ import annotations
@@ -159,7 +160,7 @@ class GoogLeNetXXSBackbone(nn.Module):
 
 
 class GoogLeNetXXSBNBackbone(nn.Module):
-    """GoogLeNet-xxs with batch normalisation: (B, in_channels, H, W) -> (B, 512, ~H/16,
+    """GoogLeNet-xxs with batch normalisation: (B, in_channels, H, W) -> (B, 128, ~H/16,
     ~W/16).
 
     The layers of `GoogLeNetXXSBackbone` (the same names, kernels and widths, the 5x5 branch
@@ -168,16 +169,23 @@ class GoogLeNetXXSBNBackbone(nn.Module):
     scale irrelevant. Module names follow the paper variant's, so that a mapping from
     torchvision's ImageNet GoogLeNet (whose layers are conv -> BN -> ReLU too) is one table.
 
+    Then ``reduce``, the paper head's conv 1x1/128 (+ BN) + ReLU, on the whole inception-4a map
+    rather than on each region's pooled maps. Why: on a map it costs what it costs on ~300
+    cells instead of 36 cells of each of ~24k windows, and the head's FC 1024 then reads RoI
+    Align maps of a fixed map, a linear function of it, which `FastRCNNHead` evaluates for all
+    windows at once through separable tables (the same numbers, ~20x fewer multiply-adds).
+    The gate reads the same (128, 6, 6) maps per region as the paper's.
+
     Args:
         in_channels: input channels.
         relu_dropout: dropout after every ReLU (stage 2 sets 0.1).
 
     Attributes:
-        out_channels: 512.
+        out_channels: 128.
         stride: 16.
     """
 
-    out_channels = 512
+    out_channels = 128
     stride = GOOGLENET_XXS_STRIDE
 
     def __init__(self, in_channels: int = 3, relu_dropout: float = 0.0) -> None:
@@ -195,13 +203,14 @@ class GoogLeNetXXSBNBackbone(nn.Module):
         self.inception3b = Inception(256, 128, 128, 192, 32, 96, 64, **kw)
         self.pool3 = nn.MaxPool2d(3, stride=2, ceil_mode=True)
         self.inception4a = Inception(480, 192, 96, 208, 16, 48, 64, **kw)
+        self.reduce = ConvReLU(512, 128, 1, **kw)
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_in", nonlinearity="relu")
 
     def forward(self, x: Tensor) -> Tensor:
-        """(B, in_channels, H, W) float -> (B, 512, H', W') with H' ~= H/16."""
+        """(B, in_channels, H, W) float -> (B, 128, H', W') with H' ~= H/16."""
         x = self.pool1(self.conv1(x))
         x = self.pool2(self.conv2(self.conv2_reduce(x)))
         x = self.inception3b(self.inception3a(x))
-        return self.inception4a(self.pool3(x))
+        return self.reduce(self.inception4a(self.pool3(x)))
