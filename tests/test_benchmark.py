@@ -81,6 +81,17 @@ def test_plan_rejects_a_stacked_or_unknown_modality(tmp_path):
             plan_jobs(BenchmarkConfig(data=str(tmp_path), out=str(tmp_path), modalities=bad))
 
 
+def test_plan_rejects_an_unknown_architecture_and_plans_each_known_one(tmp_path):
+    with pytest.raises(AdafuseError, match="unknown architecture 'googlenet'.*googlenet-xxs"):
+        plan_jobs(BenchmarkConfig(data=str(tmp_path), out=str(tmp_path), archs=("googlenet",)))
+    archs = ("cifarnet-bn-align", "googlenet-xxs-bn-align")
+    jobs, groups = plan_jobs(BenchmarkConfig(data=str(tmp_path), out=str(tmp_path / "b"),
+                                             modalities=("rgb", "depth"), archs=archs))
+    assert len(groups) == 2
+    for arch in archs:
+        assert {j.settings["arch"] for j in jobs if j.kind == "expert" and arch in j.name} == {arch}
+
+
 def test_run_state_reuses_same_settings_and_refuses_others(tiny_data, tmp_path):
     cfg = BenchmarkConfig(data=str(tiny_data), out=str(tmp_path / "b"), expert_iters=5)
     job = plan_jobs(cfg)[0][0]

@@ -39,6 +39,8 @@ def given_expert(text: str) -> tuple[str, str]:
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    from adafuse.engine.train_expert import ARCH_SOLVER_DEFAULTS
+
     p = add_command(sub, "benchmark", __doc__)
     p.add_argument("--data", required=True, help="dataset folder holding annotations.json")
     p.add_argument("--out", required=True, metavar="DIR",
@@ -48,8 +50,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--recipe", default="default", choices=("default", "paper"),
                    help="the experts' training recipe (train-expert --recipe)")
     p.add_argument("--archs", type=comma_list, default=None,
-                   help="expert architectures, comma separated (cifarnet, cifarnet-bn, "
-                   "googlenet-xxs; default: the recipe's)")
+                   help="expert architectures, comma separated, each its own table rows ("
+                   + ", ".join(ARCH_SOLVER_DEFAULTS) + "; default: the recipe's)")
     p.add_argument("--modalities", type=comma_list, default=("rgb", "depth", "flow"),
                    help="single modalities, comma separated; fusion sets are the prefixes "
                    "with two or more members")

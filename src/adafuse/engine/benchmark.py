@@ -42,7 +42,12 @@ from adafuse.data.modalities import MODALITIES
 from adafuse.engine.caltech import CaltechProtocol, protocol_record
 from adafuse.engine.common import ADDED_SETTINGS
 from adafuse.engine.evaluate import evaluate_runs
-from adafuse.engine.train_expert import AUGMENTATION_OFF, build_train_config, train_expert
+from adafuse.engine.train_expert import (
+    ARCH_SOLVER_DEFAULTS,
+    AUGMENTATION_OFF,
+    build_train_config,
+    train_expert,
+)
 from adafuse.engine.train_fusion import build_fusion_config, train_fusion
 
 __all__ = ["FUSION_OPTIMIZERS", "FUSION_OPTIMIZER_LR", "BenchmarkConfig", "BenchmarkResult",
@@ -171,6 +176,10 @@ def plan_jobs(cfg: BenchmarkConfig) -> tuple[list[Job], list[dict[str, Any]]]:
         if m not in MODALITIES or "+" in m:
             raise AdafuseError(f"--modalities: {m!r} is not a single modality; choose from "
                                f"{', '.join(k for k in MODALITIES if '+' not in k)}")
+    for arch in cfg.archs:
+        if arch not in ARCH_SOLVER_DEFAULTS:
+            raise AdafuseError(f"--archs: unknown architecture {arch!r}; choose from "
+                               f"{', '.join(ARCH_SOLVER_DEFAULTS)}")
     # Absolute: fusion runs record their experts' folders, and a relative --out would tie
     # them to the directory the benchmark was started from.
     root = Path(cfg.out).resolve()
