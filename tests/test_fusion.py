@@ -86,6 +86,36 @@ def test_gates_give_one_logit_per_expert_and_learn(gate_cls, channels, experts):
     assert gate_weights(gate(feats))[:, 0].mean().item() > before + 0.2
 
 
+def test_googlenet_gate_and_its_mixture_by_hand():
+    # Two experts, one channel, 3x3 regions: the 3x3 conv leaves 1x1. The conv sums expert 0's
+    # map and ignores expert 1's; FC 1 passes the sum on; FC 2 gives logits (h, -h).
+    gate = GoogLeNetGate(num_experts=2, feature_channels=1, pool_size=3, conv_channels=1,
+                         hidden=1)
+    conv, fc1, fc2 = gate.layers[0], gate.layers[3], gate.layers[5]
+    assert conv.weight.shape == (1, 2, 3, 3) and fc1.weight.shape == (1, 1)
+    with torch.no_grad():
+        conv.weight.zero_()
+        conv.weight[0, 0] = 1.0
+        fc1.weight.fill_(1.0)
+        fc2.weight.copy_(torch.tensor([[1.0], [-1.0]]))
+        for layer in (conv, fc1, fc2):
+            layer.bias.zero_()
+    feats = [torch.full((1, 1, 3, 3), 1 / 18), torch.full((1, 1, 3, 3), 5.0)]
+    logits = gate(feats)
+    assert logits[0].tolist() == pytest.approx([0.5, -0.5])  # h = 9 * 1/18
+    g = gate_weights(logits)
+    g0 = 1 / (1 + math.exp(-1.0))  # softmax of (0.5, -0.5)
+    assert g[0, 0].item() == pytest.approx(g0)
+    probs = torch.tensor([[[0.1, 0.9], [0.8, 0.2]]])  # (R=1, M=2, 2)
+    fused = mixture_probs(g, probs)
+    assert fused[0, 1].item() == pytest.approx(g0 * 0.9 + (1 - g0) * 0.2)
+    assert fused[0, 1].item() == pytest.approx(0.7118, abs=1e-4)
+    # Expert 0 missing: its maps count as zeros, so h = 0 and the weights renormalise to (0, 1).
+    present = torch.tensor([False, True])
+    assert gate(feats, present)[0].tolist() == pytest.approx([0.0, 0.0])
+    assert gate_weights(gate(feats, present), present)[0].tolist() == pytest.approx([0.0, 1.0])
+
+
 def test_missing_expert_features_are_zeros_for_the_gate_and_late_fusion_refuses():
     torch.manual_seed(0)
     gate = CifarNetGate(num_experts=2, feature_channels=4)
