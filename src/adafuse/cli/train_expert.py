@@ -1,5 +1,5 @@
-"""training stage 1: train one Fast R-CNN expert (CifarNet, CifarNet-BN or GoogLeNet-xxs) on one
-modality
+"""training stage 1: train one Fast R-CNN expert (CifarNet, CifarNet-BN, GoogLeNet-xxs or
+ResNet-18) on one modality
 
 Train one expert alone on the train split with a named recipe (--recipe default: CifarNet-BN,
 AdamW, warm-up and cosine decay; --recipe paper: the release's CifarNet, SGD and step schedule),
@@ -23,6 +23,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     from adafuse.data.modalities import MODALITIES
     from adafuse.engine.stages import OPTIMIZERS
     from adafuse.engine.train_expert import ARCH_SOLVER_DEFAULTS, LR_SCHEDULES, RECIPES
+    from adafuse.models import IMAGENET_SOURCES
 
     p = add_command(sub, "train-expert", __doc__)
     p.add_argument("--data", required=True, help="dataset folder holding annotations.json")
@@ -67,11 +68,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "random pool (0: uniform background sampling, as in the release)")
     p.add_argument("--hard-negative-pool", type=positive_int, default=512,
                    help="random background windows per image scored to find hard negatives")
-    p.add_argument("--init-weights", metavar="FILE_OR_RUN", default=None,
+    p.add_argument("--init-weights", metavar="FILE_OR_RUN|imagenet", default=None,
                    help="start from these weights instead of from scratch: a .safetensors "
                    "file or a train-expert run folder; every tensor that fits by name and "
                    "shape is loaded (e.g. fine-tune a shipped or simulation-trained expert on "
-                   "your data); the file's sha256 goes into config.json")
+                   "your data); the file's sha256 goes into config.json. 'imagenet': the "
+                   "backbone from torchvision's ImageNet weights (read from its cache, "
+                   "$TORCH_HOME/hub/checkpoints, or downloaded there), for --arch "
+                   f"{' and '.join(IMAGENET_SOURCES)} on 3-channel input; an error, not "
+                   "training from scratch, where they cannot be had")
     aug = p.add_argument_group(
         "augmentation", "training images only; colour jitter touches camera channels (RGB), "
         "never jet depth or flow, whose colours are measurements; flips negate flow's "

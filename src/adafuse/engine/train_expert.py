@@ -48,7 +48,7 @@ from adafuse.data.annotations import condition_order, load_dataset_index
 from adafuse.data.augment import TrainAugmentation
 from adafuse.data.flow import FlowSettings
 from adafuse.data.loader import Batch, DetectionDataset, collate_samples
-from adafuse.data.modalities import get_modality
+from adafuse.data.modalities import PIXEL_MEANS_BGR, get_modality
 from adafuse.detector import RegionPipeline
 from adafuse.engine.checkpoint import load_matching_weights, save_weights
 from adafuse.engine.common import run_distributed
@@ -73,7 +73,14 @@ from adafuse.engine.trainer import (
     check_ranks_agree,
     restore_checkpoint,
 )
-from adafuse.models import ARCHITECTURES, FastRCNNExpert, build_expert, fast_rcnn_loss
+from adafuse.models import (
+    ARCHITECTURES,
+    IMAGENET_SOURCES,
+    FastRCNNExpert,
+    build_expert,
+    fast_rcnn_loss,
+    load_imagenet_weights,
+)
 from adafuse.models.losses import FastRCNNLoss
 from adafuse.ops import RegionSampler, SlidingWindowProposals, geometric_heights, sample_regions
 from adafuse.ops.proposals import DEFAULT_ASPECT_RATIOS, DEFAULT_STRIDE_FRACTION
@@ -81,6 +88,7 @@ from adafuse.ops.proposals import DEFAULT_ASPECT_RATIOS, DEFAULT_STRIDE_FRACTION
 __all__ = [
     "ARCH_SOLVER_DEFAULTS",
     "AUGMENTATION_OFF",
+    "IMAGENET",
     "RECIPES",
     "TrainExpertConfig",
     "TrainResult",
@@ -114,6 +122,9 @@ ARCH_SOLVER_DEFAULTS: dict[str, dict[str, float]] = {
                       "first_conv_lr_mult": 1.0},
     "googlenet-xxs-bn-align": {"weight_decay": 0.0002, "lr_step": 30000, "lr_gamma": 0.96,
                                "first_conv_lr_mult": 1.0},
+    # No release setting exists for ResNet-18: GoogLeNet-xxs's, whose head it shares.
+    "resnet18-align": {"weight_decay": 0.0002, "lr_step": 30000, "lr_gamma": 0.96,
+                       "first_conv_lr_mult": 1.0},
 }
 # The named training recipes (settings the user did not give come from the recipe, then from
 # the architecture's defaults above).
@@ -130,6 +141,8 @@ RECIPES: dict[str, dict[str, Any]] = {
                 "regions_per_image": 128, "first_conv_lr_mult": 1.0},
 }
 LR_SCHEDULES = ("step", "cosine")
+# The init_weights value that asks for torchvision's ImageNet backbone weights.
+IMAGENET = "imagenet"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -170,7 +183,8 @@ class TrainExpertConfig(SolverSettings, SamplingSettings, LoopSettings):
     augment_contrast: float = 0.25
     # Initial weights (a safetensors file or a train-expert run folder): every tensor that
     # fits by name and shape, e.g. to fine-tune a shipped or simulation-trained expert on
-    # real data, or to start from converted ImageNet weights. None = from scratch (seeded).
+    # real data; IMAGENET ("imagenet"): the backbone from torchvision's ImageNet weights
+    # (adafuse.models.imagenet; a file named so is "./imagenet"). None = from scratch (seeded).
     init_weights: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
@@ -216,7 +230,24 @@ def build_train_config(**settings: Any) -> TrainExpertConfig:
         training_augmentation(cfg)
     except ValueError as exc:
         raise AdafuseError(f"bad augmentation setting: {exc}") from None
+    if cfg.init_weights == IMAGENET:
+        _check_imagenet_init(cfg)
     return cfg
+
+
+def _check_imagenet_init(cfg: TrainExpertConfig) -> None:
+    """Refuse ``init_weights="imagenet"`` before any data is read where it cannot apply."""
+    if cfg.arch not in IMAGENET_SOURCES:
+        raise AdafuseError(
+            f"--init-weights imagenet: no ImageNet mapping for --arch {cfg.arch}; there is one "
+            f"for {', '.join(IMAGENET_SOURCES)} (or give a weights file, or leave "
+            "--init-weights out to train from scratch)")
+    channels = get_modality(cfg.modality).channels
+    if channels != 3:
+        raise AdafuseError(
+            f"--init-weights imagenet: ImageNet weights take 3-channel colour images, and "
+            f"--modality {cfg.modality} gives {channels} channels (leave --init-weights out to "
+            "train from scratch)")
 
 
 # The config settings that turn every part of the training augmentation off (the release's
@@ -450,12 +481,18 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
     torch.manual_seed(cfg.seed)
     model = build_expert(cfg.arch, in_channels=train_ds.channels)
     if cfg.init_weights is not None and not resume:  # a resumed run reads its checkpoint
-        init = load_matching_weights(model, cfg.init_weights)
+        if cfg.init_weights == IMAGENET:
+            init = load_imagenet_weights(model, cfg.arch, pixel_means_bgr=PIXEL_MEANS_BGR,
+                                         progress=main and cfg.progress)
+            resolved["init_weights_source"] = init["source"]
+        else:
+            init = load_matching_weights(model, cfg.init_weights)
         resolved["init_weights_sha256"] = init["sha256"]
         resolved["init_weights_kept"] = init["kept"]  # left at their seeded initialisation
         if main:
             total = len(init["loaded"]) + len(init["kept"])
-            print(f"initialised {len(init['loaded'])} of {total} tensors from {init['file']}"
+            origin = init["file"] + (f", {init['source']}" if "source" in init else "")
+            print(f"initialised {len(init['loaded'])} of {total} tensors from {origin}"
                   + (f"; kept from scratch: {', '.join(init['kept'])}" if init["kept"] else ""))
     model = model.to(device)
     optimizer = build_optimizer(model, cfg)
@@ -464,11 +501,14 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
     if resume:
         # A cosine schedule ends at --iters: changing it would change the weights.
         resumable = RESUMABLE_KEYS - ({"iters"} if cfg.lr_schedule == "cosine" else set())
+        # "imagenet" is a name, not a path: compared as it is.
+        paths = {"data", "out"} | ({"init_weights"} if cfg.init_weights != IMAGENET else set())
         ckpt = restore_checkpoint(ckpt_path, settings=cfg.to_dict(), resumable=resumable,
-                                  path_keys={"data", "out", "init_weights"}, model=model,
+                                  path_keys=paths, model=model,
                                   optimizer=optimizer, scheduler=scheduler, what="model")
         start = ckpt.step
-        resolved.update({k: ckpt.config[k] for k in ("init_weights_sha256", "init_weights_kept")
+        resolved.update({k: ckpt.config[k] for k in ("init_weights_sha256", "init_weights_kept",
+                                                      "init_weights_source")
                          if k in ckpt.config})
     if main:
         run_dir.mkdir(parents=True, exist_ok=True)

@@ -156,10 +156,12 @@ class GoogLeNetGate(nn.Module):
 
 # The gate that goes with each expert architecture.
 # CifarNet-BN experts give the same (64, 6, 6) maps per region as CifarNet: the same gate.
+# ResNet-18 experts carry GoogLeNet-xxs's head, whose 1x1/128 conv gives (128, 6, 6) maps.
 GATES: dict[str, type[nn.Module]] = {"cifarnet": CifarNetGate, "cifarnet-bn": CifarNetGate,
                                      "cifarnet-bn-align": CifarNetGate,
                                      "googlenet-xxs": GoogLeNetGate,
-                                     "googlenet-xxs-bn-align": GoogLeNetGate}
+                                     "googlenet-xxs-bn-align": GoogLeNetGate,
+                                     "resnet18-align": GoogLeNetGate}
 
 
 def build_gate(arch: str, num_experts: int, feature_channels: int, pool_size: int = 6,

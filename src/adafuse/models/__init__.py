@@ -1,4 +1,5 @@
-"""Expert CNNs (CifarNet, GoogLeNet-xxs) with a Fast R-CNN region head, and their loss.
+"""Expert CNNs (CifarNet, GoogLeNet-xxs, ResNet-18) with a Fast R-CNN region head, their loss,
+and the mapping of torchvision's ImageNet weights onto them (`imagenet`).
 
 Never imports from ``adafuse.data``: models see tensors only.
 """
@@ -15,6 +16,7 @@ from .expert import (
     build_expert,
     build_googlenet_xxs_bn_align_expert,
     build_googlenet_xxs_expert,
+    build_resnet18_align_expert,
 )
 from .fast_rcnn import POOLINGS, FastRCNNHead, HeadOutput
 from .googlenet_xxs import (
@@ -23,13 +25,22 @@ from .googlenet_xxs import (
     GoogLeNetXXSBNBackbone,
     Inception,
 )
+from .imagenet import (
+    IMAGENET_SOURCES,
+    ImageNetWeightsUnavailable,
+    imagenet_backbone_state,
+    load_imagenet_weights,
+)
 from .losses import FastRCNNLoss, fast_rcnn_loss
+from .resnet import RESNET18_STRIDE, ResNet18Backbone
 
 __all__ = [
     "ARCHITECTURES",
     "CIFARNET_STRIDE",
     "GOOGLENET_XXS_STRIDE",
+    "IMAGENET_SOURCES",
     "POOLINGS",
+    "RESNET18_STRIDE",
     "CifarNetBNBackbone",
     "CifarNetBackbone",
     "ExpertOutput",
@@ -39,7 +50,9 @@ __all__ = [
     "GoogLeNetXXSBNBackbone",
     "GoogLeNetXXSBackbone",
     "HeadOutput",
+    "ImageNetWeightsUnavailable",
     "Inception",
+    "ResNet18Backbone",
     "UnknownArchitectureError",
     "WithinChannelLRN",
     "build_cifarnet_bn_align_expert",
@@ -48,5 +61,8 @@ __all__ = [
     "build_expert",
     "build_googlenet_xxs_bn_align_expert",
     "build_googlenet_xxs_expert",
+    "build_resnet18_align_expert",
     "fast_rcnn_loss",
+    "imagenet_backbone_state",
+    "load_imagenet_weights",
 ]

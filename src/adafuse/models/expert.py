@@ -19,6 +19,7 @@ from ..ops.boxes import BoxCoder, Detections, postprocess_detections
 from .cifarnet import CifarNetBackbone, CifarNetBNBackbone
 from .fast_rcnn import FastRCNNHead
 from .googlenet_xxs import GoogLeNetXXSBackbone, GoogLeNetXXSBNBackbone
+from .resnet import ResNet18Backbone
 
 __all__ = [
     "ARCHITECTURES",
@@ -31,6 +32,7 @@ __all__ = [
     "build_expert",
     "build_googlenet_xxs_bn_align_expert",
     "build_googlenet_xxs_expert",
+    "build_resnet18_align_expert",
 ]
 
 PERSON = 1
@@ -42,9 +44,9 @@ class ExpertOutput:
 
     Attributes:
         distinct_features: the gating network's input maps (CifarNet: RoI-pooled conv3 maps,
-            C = 64; GoogLeNet-xxs: 1x1/128 conv maps after RoI pooling, C = 128): (R, C, 6, 6)
-            one per region, or with ``feature_rows`` (U, C, 6, 6) one per distinct RoI (RoI
-            max pooling) or one per region in another order (RoI Align).
+            C = 64; GoogLeNet-xxs, ResNet-18: 1x1/128 conv maps after RoI pooling, C = 128):
+            (R, C, 6, 6) one per region, or with ``feature_rows`` (U, C, 6, 6) one per
+            distinct RoI (RoI max pooling) or one per region in another order (RoI Align).
         class_logits: (R, 2).
         class_probs: (R, 2) softmax of the logits; column 1 is the person probability.
         box_deltas: (R, 8) class-specific `BoxCoder` deltas, columns 4:8 for person.
@@ -336,12 +338,32 @@ def build_googlenet_xxs_bn_align_expert(
                                                     num_classes, "align", conv_channels=None))
 
 
+def build_resnet18_align_expert(
+    in_channels: int = 3,
+    fc_dropout: float = 0.7,
+    relu_dropout: float = 0.0,
+    num_classes: int = 2,
+) -> FastRCNNExpert:
+    """ResNet-18 up to layer3 (`ResNet18Backbone`, 256 ch at 1/16) with GoogLeNet-xxs's head:
+    RoI Align 6x6 -> conv 1x1/128 + ReLU -> FC 1024 + ReLU -> dropout 0.7 -> class and box FC.
+
+    The head is `build_googlenet_xxs_bn_align_expert`'s, so the two experts differ only in
+    the backbone and the GoogLeNet gate reads the same (128, 6, 6) maps per region. (A ResNet
+    "C4" detector runs layer4 on every region instead: 75 M multiply-adds per 6x6 region, 19 G
+    for a step's 256 regions, over four times the backbone's 4.3 G for the step's two
+    240 x 320 images.)"""
+    backbone = ResNet18Backbone(in_channels=in_channels, relu_dropout=relu_dropout)
+    return FastRCNNExpert(
+        backbone, _googlenet_head(backbone, fc_dropout, relu_dropout, num_classes, "align"))
+
+
 ARCHITECTURES: dict[str, Callable[..., FastRCNNExpert]] = {
     "cifarnet": build_cifarnet_expert,
     "cifarnet-bn": build_cifarnet_bn_expert,
     "cifarnet-bn-align": build_cifarnet_bn_align_expert,
     "googlenet-xxs": build_googlenet_xxs_expert,
     "googlenet-xxs-bn-align": build_googlenet_xxs_bn_align_expert,
+    "resnet18-align": build_resnet18_align_expert,
 }
 
 
@@ -355,7 +377,8 @@ def build_expert(
 ) -> FastRCNNExpert:
     """Build an untrained expert by architecture name (a key of `ARCHITECTURES`).
 
-    ``fc_dropout=None`` keeps the architecture's default (CifarNet 0.5, GoogLeNet-xxs 0.7).
+    ``fc_dropout=None`` keeps the architecture's default (CifarNet 0.5, GoogLeNet-xxs and
+    ResNet-18 0.7).
     Raises `UnknownArchitectureError` (a ValueError) naming the valid choices.
     """
     try:
