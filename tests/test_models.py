@@ -114,6 +114,26 @@ def test_inception_branch_widths_and_true_5x5(arch):
     assert m.out_channels == 512
 
 
+@pytest.mark.parametrize(("size", "out"), [((97, 131), (7, 9)), ((240, 320), (15, 20)),
+                                           ((480, 640), (30, 40))])
+def test_resnet18_backbone_is_torchvisions_up_to_layer3_at_stride_16(size, out):
+    # Every stride-2 layer rounds up: ceil(97 / 16) = 7, ceil(131 / 16) = 9.
+    model = build_expert("resnet18-align", in_channels=6)
+    net = model.backbone.eval()
+    with torch.no_grad():
+        assert net(torch.zeros(1, 6, *size)).shape == (1, 256, *out)
+    assert net.stride == 16 and model.head.spatial_scale == 1 / 16
+    assert model.head.pooling == "align" and model.feature_shape == (128, 6, 6)
+    # torchvision's names and layers, layer4 and fc left out; only conv1 follows in_channels.
+    names = {n.split(".")[0] for n in net.state_dict()}
+    assert names == {"conv1", "bn1", "layer1", "layer2", "layer3"}
+    assert net.conv1.weight.shape == (64, 6, 7, 7) and net.conv1.bias is None
+    assert [len(layer) for layer in (net.layer1, net.layer2, net.layer3)] == [2, 2, 2]
+    # Stage 2's dropout reaches the backbone: one module, applied after every block.
+    model.set_dropout(relu_p=0.1)
+    assert net.dropout.p == 0.1
+
+
 def test_cifarnet_parameter_count_by_hand():
     model = build_expert("cifarnet")
     conv = (3 * 32 * 25 + 32) + (32 * 32 * 25 + 32) + (32 * 64 * 25 + 64)
@@ -131,7 +151,8 @@ def _proposals(h: int, w: int, n: int, seed: int) -> torch.Tensor:
 @pytest.mark.parametrize(
     ("arch", "feature_shape"),
     [("cifarnet", (64, 6, 6)), ("cifarnet-bn", (64, 6, 6)), ("cifarnet-bn-align", (64, 6, 6)),
-     ("googlenet-xxs", (128, 6, 6)), ("googlenet-xxs-bn-align", (128, 6, 6))]
+     ("googlenet-xxs", (128, 6, 6)), ("googlenet-xxs-bn-align", (128, 6, 6)),
+     ("resnet18-align", (128, 6, 6))]
 )
 @pytest.mark.parametrize("in_channels", [3, 6])
 def test_expert_outputs(arch, feature_shape, in_channels):
@@ -286,13 +307,13 @@ def test_head_scale_must_match_backbone_stride():
 
 def test_unknown_architecture_names_the_choices():
     with pytest.raises(ValueError, match="'cifarnet', 'cifarnet-bn', 'cifarnet-bn-align', "
-                       "'googlenet-xxs', 'googlenet-xxs-bn-align'") as err:
+                       "'googlenet-xxs', 'googlenet-xxs-bn-align', 'resnet18-align'") as err:
         build_expert("resnet")
     assert "resnet" in str(err.value)
     assert isinstance(err.value, UnknownArchitectureError)
     assert isinstance(err.value, AdafuseError)
     assert set(ARCHITECTURES) == {"cifarnet", "cifarnet-bn", "cifarnet-bn-align", "googlenet-xxs",
-                                  "googlenet-xxs-bn-align"}
+                                  "googlenet-xxs-bn-align", "resnet18-align"}
 
 
 def test_detect_limits_and_nms():

@@ -70,7 +70,9 @@ from ..core.errors import AdafuseError
 
 __all__ = [
     "GOOGLENET_MODULES",
+    "IMAGENET_MEAN",
     "IMAGENET_SOURCES",
+    "IMAGENET_STD",
     "ImageNetSource",
     "ImageNetWeightsUnavailable",
     "fetch_imagenet_state",
