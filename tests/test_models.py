@@ -132,6 +132,12 @@ def test_resnet18_backbone_is_torchvisions_up_to_layer3_at_stride_16(size, out):
     # Stage 2's dropout reaches the backbone: one module, applied after every block.
     model.set_dropout(relu_p=0.1)
     assert net.dropout.p == 0.1
+    # The GoogLeNet-xxs gate reads two such experts' (128, 6, 6) maps.
+    from adafuse.fusion.gating import GoogLeNetGate, build_gate
+
+    gate = build_gate("resnet18-align", num_experts=2, feature_channels=128)
+    assert isinstance(gate, GoogLeNetGate)
+    assert gate([torch.rand(5, 128, 6, 6)] * 2).shape == (5, 2)
 
 
 def test_cifarnet_parameter_count_by_hand():
