@@ -29,6 +29,7 @@ from adafuse.models.imagenet import (
     IMAGENET_STD,
     ImageNetWeightsUnavailable,
     fetch_imagenet_state,
+    format_imagenet_report,
     googlenet_to_xxs,
     imagenet_backbone_state,
     imagenet_cache_file,
@@ -70,9 +71,19 @@ def _shapes(state: dict[str, Tensor]) -> dict[str, tuple[int, ...]]:
     return {k: tuple(v.shape) for k, v in state.items()}
 
 
+def _without_reduce(state: dict[str, Tensor]) -> dict[str, Tensor]:
+    """A backbone state dict less ``reduce``, the 1x1/128 conv torchvision has no layer for."""
+    return {k: v for k, v in state.items() if not k.startswith("reduce.")}
+
+
 def test_googlenet_mapping_gives_every_tensor_of_ours_with_its_shape(tv_googlenet):
     mapped = googlenet_to_xxs(tv_googlenet.state_dict())
-    assert _shapes(mapped) == _shapes(GoogLeNetXXSBNBackbone().state_dict())
+    ours = GoogLeNetXXSBNBackbone().state_dict()
+    assert _shapes(mapped) == _shapes(_without_reduce(ours))
+    assert {k for k in ours if k not in mapped} == {
+        f"reduce.{i}.{leaf}" for i, leaf in [(0, "weight"), (1, "weight"), (1, "bias"),
+                                             (1, "running_mean"), (1, "running_var"),
+                                             (1, "num_batches_tracked")]}
 
 
 def test_googlenet_tensors_land_where_they_should(tv_googlenet):
@@ -118,12 +129,14 @@ def _resnet_features(tv: nn.Module, x: Tensor) -> Tensor:
 
 @pytest.mark.parametrize("arch", ["googlenet-xxs-bn-align", "resnet18-align"])
 def test_mapped_backbone_computes_torchvisions_features(arch, tv_googlenet, tv_resnet18):
-    """Before the input fold the mapped backbone is torchvision's network, number for number
-    (this checks the 5x5 embedding and every branch's place in the concatenation)."""
+    """Before the input fold the mapped backbone up to ``reduce`` is torchvision's network,
+    number for number (this checks the 5x5 embedding and every branch's place in the
+    concatenation)."""
     tv, convert, features = ((tv_googlenet, googlenet_to_xxs, _googlenet_features)
                              if arch.startswith("googlenet")
                              else (tv_resnet18, resnet18_to_s16, _resnet_features))
     ours = build_expert(arch).backbone
+    ours.reduce = nn.Identity()  # torchvision's features are those before it
     ours.load_state_dict(convert(tv.state_dict()), strict=True)
     ours.eval()
     x = torch.randn(1, 3, 97, 131, generator=torch.Generator().manual_seed(3))
@@ -136,7 +149,7 @@ def test_mapped_backbone_computes_torchvisions_features(arch, tv_googlenet, tv_r
 
 def test_resnet18_mapping_keeps_names_and_drops_layer4(tv_resnet18):
     mapped = resnet18_to_s16(tv_resnet18.state_dict())
-    assert _shapes(mapped) == _shapes(ResNet18Backbone().state_dict())
+    assert _shapes(mapped) == _shapes(_without_reduce(ResNet18Backbone().state_dict()))
     assert torch.equal(mapped["layer3.1.bn2.running_var"],
                        tv_resnet18.state_dict()["layer3.1.bn2.running_var"])
 
@@ -152,8 +165,10 @@ def test_folded_conv1_on_our_input_equals_torchvisions_on_its_input(
     google = arch.startswith("googlenet")
     tv = tv_googlenet if google else tv_resnet18
     ours = build_expert(arch).backbone
-    ours.load_state_dict(imagenet_backbone_state(arch, tv.state_dict(),
-                                                 pixel_means_bgr=PIXEL_MEANS_BGR))
+    missing, unexpected = ours.load_state_dict(
+        imagenet_backbone_state(arch, tv.state_dict(), pixel_means_bgr=PIXEL_MEANS_BGR),
+        strict=False)
+    assert unexpected == [] and all(k.startswith("reduce.") for k in missing)
     ours.eval()
     h, w = 64, 80
     pixels_rgb = torch.randint(0, 256, (1, 3, h, w),
@@ -213,20 +228,50 @@ def test_unavailable_weights_say_what_why_where_and_how_to_go_without(arch, offl
     assert offline == [weights.url]  # one try at torchvision's own URL, no retries
 
 
-def test_weights_are_read_from_torchvisions_cache(offline, tv_resnet18):
-    digest = _cache("resnet18-align", tv_resnet18)
+@pytest.mark.parametrize("arch", ["googlenet-xxs-bn-align", "resnet18-align"])
+def test_weights_are_read_from_torchvisions_cache(arch, offline, tv_googlenet, tv_resnet18):
+    google = arch.startswith("googlenet")
+    tv = (tv_googlenet if google else tv_resnet18).state_dict()
+    digest = _cache(arch, tv_googlenet if google else tv_resnet18)
     torch.manual_seed(5)
-    model = build_expert("resnet18-align")
-    head = {k: v.clone() for k, v in model.state_dict().items() if k.startswith("head.")}
-    report = load_imagenet_weights(model, "resnet18-align", pixel_means_bgr=PIXEL_MEANS_BGR)
+    model = build_expert(arch)
+    # The head and the backbone's reduce conv keep their seeded initialisation.
+    own = {k: v.clone() for k, v in model.state_dict().items()
+           if k.startswith(("head.", "backbone.reduce."))}
+    report = load_imagenet_weights(model, arch, pixel_means_bgr=PIXEL_MEANS_BGR)
     assert offline == []  # the cache was read; nothing was downloaded
     assert report["sha256"] == digest
-    assert "ResNet18_Weights.IMAGENET1K_V1" in report["source"]
-    assert report["kept"] == sorted(head)  # the head keeps its seeded initialisation
+    assert IMAGENET_SOURCES[arch].weights in report["source"]
+    assert report["kept"] == sorted(own)
+    assert report["backbone_kept"] == sorted(k for k in own if k.startswith("backbone."))
+    assert len(report["backbone_kept"]) == 6  # conv weight, BN affine and statistics
+    backbone = [k for k in model.state_dict() if k.startswith("backbone.")]
+    assert sorted(report["loaded"] + report["backbone_kept"]) == sorted(backbone)
     state = model.state_dict()
-    assert all(torch.equal(state[k], v) for k, v in head.items())
-    assert torch.equal(state["backbone.layer2.0.downsample.0.weight"],
-                       tv_resnet18.state_dict()["layer2.0.downsample.0.weight"])
+    assert all(torch.equal(state[k], v) for k, v in own.items())
+    if google:
+        assert torch.equal(state["backbone.inception4a.branch5.1.0.weight"][..., 1:4, 1:4],
+                           tv["inception4a.branch3.1.conv.weight"])
+        assert torch.equal(state["backbone.inception3b.branch_pool.1.1.running_var"],
+                           tv["inception3b.branch4.1.bn.running_var"])
+    else:
+        assert torch.equal(state["backbone.layer2.0.downsample.0.weight"],
+                           tv["layer2.0.downsample.0.weight"])
+    line = format_imagenet_report(report)
+    assert f"initialised {len(report['loaded'])} of {len(backbone)} backbone tensors" in line
+    assert "backbone.reduce (6 tensors)" in line and report["file"] in line
+
+
+def test_a_state_dict_that_does_not_fit_names_what_is_wrong(offline, tv_resnet18):
+    state = tv_resnet18.state_dict()
+    del state["layer3.1.bn2.running_var"]
+    file = imagenet_cache_file("resnet18-align")
+    file.parent.mkdir(parents=True)
+    torch.save(state, file)
+    model = build_expert("resnet18-align")
+    with pytest.raises(AdafuseError, match="missing: layer3.1.bn2.running_var; unexpected: "
+                       "none; other shapes: none"):
+        load_imagenet_weights(model, "resnet18-align", pixel_means_bgr=PIXEL_MEANS_BGR)
 
 
 def test_a_model_that_reads_other_than_3_channels_is_refused(offline):
@@ -254,7 +299,7 @@ def test_cli_error_is_one_line(tiny_data, tmp_path, capsys):
 
 
 def test_training_from_imagenet_weights_records_them_and_resumes(tiny_data, tmp_path, offline,
-                                                                  tv_resnet18):
+                                                                  tv_resnet18, capsys):
     digest = _cache("resnet18-align", tv_resnet18)
     settings = dict(data=str(tiny_data), modality="rgb", recipe="paper", arch="resnet18-align",
                     out=str(tmp_path / "run"), iters=1, init_weights="imagenet",
@@ -262,10 +307,13 @@ def test_training_from_imagenet_weights_records_them_and_resumes(tiny_data, tmp_
                     log_every=1, workers=0, test_eval=False, max_eval_images=1, progress=False)
     result = train_expert(build_train_config(**settings))
     assert result.step == 1 and offline == []
+    # The log says what was loaded and what was not.
+    assert "not loaded (no ImageNet counterpart, from scratch): backbone.reduce (6 tensors)" \
+        in capsys.readouterr().out
     saved = json.loads((tmp_path / "run" / "config.json").read_text())
     assert saved["init_weights"] == "imagenet" and saved["init_weights_sha256"] == digest
     assert "ResNet18_Weights.IMAGENET1K_V1" in saved["init_weights_source"]
-    assert saved["init_weights_kept"] and all(k.startswith("head.")
+    assert saved["init_weights_kept"] and all(k.startswith(("head.", "backbone.reduce."))
                                               for k in saved["init_weights_kept"])
     step_row = (tmp_path / "run" / "log.csv").read_text().splitlines()[1]
     assert step_row.startswith("1,0,") and "nan" not in step_row

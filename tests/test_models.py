@@ -121,17 +121,21 @@ def test_resnet18_backbone_is_torchvisions_up_to_layer3_at_stride_16(size, out):
     model = build_expert("resnet18-align", in_channels=6)
     net = model.backbone.eval()
     with torch.no_grad():
-        assert net(torch.zeros(1, 6, *size)).shape == (1, 256, *out)
+        assert net(torch.zeros(1, 6, *size)).shape == (1, 128, *out)
     assert net.stride == 16 and model.head.spatial_scale == 1 / 16
     assert model.head.pooling == "align" and model.feature_shape == (128, 6, 6)
-    # torchvision's names and layers, layer4 and fc left out; only conv1 follows in_channels.
+    # torchvision's names and layers, layer4 and fc left out; only conv1 follows in_channels;
+    # then GoogLeNet-xxs-BN's reduce (1x1/128 + BN + ReLU), so the head is that expert's.
     names = {n.split(".")[0] for n in net.state_dict()}
-    assert names == {"conv1", "bn1", "layer1", "layer2", "layer3"}
+    assert names == {"conv1", "bn1", "layer1", "layer2", "layer3", "reduce"}
     assert net.conv1.weight.shape == (64, 6, 7, 7) and net.conv1.bias is None
     assert [len(layer) for layer in (net.layer1, net.layer2, net.layer3)] == [2, 2, 2]
-    # Stage 2's dropout reaches the backbone: one module, applied after every block.
+    assert net.reduce[0].weight.shape == (128, 256, 1, 1) and net.reduce[0].bias is None
+    assert isinstance(model.head.conv, torch.nn.Identity)
+    assert model.head._hidden_layer_on_maps() is model.head.fc[1]  # the separable path
+    # Stage 2's dropout reaches the backbone: one module after every block, reduce's own.
     model.set_dropout(relu_p=0.1)
-    assert net.dropout.p == 0.1
+    assert net.dropout.p == 0.1 and net.reduce[3].p == 0.1
     # The GoogLeNet-xxs gate reads two such experts' (128, 6, 6) maps.
     from adafuse.fusion.gating import GoogLeNetGate, build_gate
 
@@ -426,11 +430,13 @@ def test_googlenet_xxs_bn_variant_layers():
     assert count(bn) == count(paper) + sum(c.out_channels for c in convs)
 
 
-def test_hidden_layer_on_align_maps_matches_pooling_then_fc():
-    """Above DEDUP_MIN_REGIONS windows, eval mode computes GoogLeNet-xxs-BN's FC 1024 through
-    the separable table; it must give the logits and deltas of pooling then the FC."""
+@pytest.mark.parametrize("arch", ["googlenet-xxs-bn-align", "resnet18-align"])
+def test_hidden_layer_on_align_maps_matches_pooling_then_fc(arch):
+    """Above DEDUP_MIN_REGIONS windows, eval mode computes GoogLeNet-xxs-BN's (and
+    ResNet-18's, the same head) FC 1024 through the separable table; it must give the logits
+    and deltas of pooling then the FC."""
     torch.manual_seed(0)
-    model = build_expert("googlenet-xxs-bn-align").eval()
+    model = build_expert(arch).eval()
     fmap = torch.rand(1, 128, 9, 12)
     boxes = _proposals(144, 192, 3000, 5)
     head = model.head

@@ -79,6 +79,7 @@ from adafuse.models import (
     FastRCNNExpert,
     build_expert,
     fast_rcnn_loss,
+    format_imagenet_report,
     load_imagenet_weights,
 )
 from adafuse.models.losses import FastRCNNLoss
@@ -485,15 +486,17 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
             init = load_imagenet_weights(model, cfg.arch, pixel_means_bgr=PIXEL_MEANS_BGR,
                                          progress=main and cfg.progress)
             resolved["init_weights_source"] = init["source"]
+            message = format_imagenet_report(init)
         else:
             init = load_matching_weights(model, cfg.init_weights)
+            total = len(init["loaded"]) + len(init["kept"])
+            message = (f"initialised {len(init['loaded'])} of {total} tensors from "
+                       f"{init['file']}" + (f"; kept from scratch: {', '.join(init['kept'])}"
+                                            if init["kept"] else ""))
         resolved["init_weights_sha256"] = init["sha256"]
         resolved["init_weights_kept"] = init["kept"]  # left at their seeded initialisation
         if main:
-            total = len(init["loaded"]) + len(init["kept"])
-            origin = init["file"] + (f", {init['source']}" if "source" in init else "")
-            print(f"initialised {len(init['loaded'])} of {total} tensors from {origin}"
-                  + (f"; kept from scratch: {', '.join(init['kept'])}" if init["kept"] else ""))
+            print(message)
     model = model.to(device)
     optimizer = build_optimizer(model, cfg)
     scheduler = build_scheduler(optimizer, cfg)

@@ -28,6 +28,7 @@ from .googlenet_xxs import (
 from .imagenet import (
     IMAGENET_SOURCES,
     ImageNetWeightsUnavailable,
+    format_imagenet_report,
     imagenet_backbone_state,
     load_imagenet_weights,
 )
@@ -63,6 +64,7 @@ __all__ = [
     "build_googlenet_xxs_expert",
     "build_resnet18_align_expert",
     "fast_rcnn_loss",
+    "format_imagenet_report",
     "imagenet_backbone_state",
     "load_imagenet_weights",
 ]

@@ -44,8 +44,9 @@ class ExpertOutput:
 
     Attributes:
         distinct_features: the gating network's input maps (CifarNet: RoI-pooled conv3 maps,
-            C = 64; GoogLeNet-xxs, ResNet-18: 1x1/128 conv maps after RoI pooling, C = 128):
-            (R, C, 6, 6) one per region, or with ``feature_rows`` (U, C, 6, 6) one per
+            C = 64; GoogLeNet-xxs: 1x1/128 conv maps after RoI pooling, C = 128; its BN
+            variant and ResNet-18: RoI Align maps of the backbone's final 1x1/128 conv, C =
+            128): (R, C, 6, 6) one per region, or with ``feature_rows`` (U, C, 6, 6) one per
             distinct RoI (RoI max pooling) or one per region in another order (RoI Align).
         class_logits: (R, 2).
         class_probs: (R, 2) softmax of the logits; column 1 is the person probability.
@@ -344,17 +345,18 @@ def build_resnet18_align_expert(
     relu_dropout: float = 0.0,
     num_classes: int = 2,
 ) -> FastRCNNExpert:
-    """ResNet-18 up to layer3 (`ResNet18Backbone`, 256 ch at 1/16) with GoogLeNet-xxs's head:
-    RoI Align 6x6 -> conv 1x1/128 + ReLU -> FC 1024 + ReLU -> dropout 0.7 -> class and box FC.
+    """ResNet-18 up to layer3 and a 1x1/128 conv (`ResNet18Backbone`, 128 ch at 1/16) with
+    `build_googlenet_xxs_bn_align_expert`'s head: RoI Align 6x6 -> FC 1024 + ReLU -> dropout
+    0.7 -> class and box FC.
 
-    The head is `build_googlenet_xxs_bn_align_expert`'s, so the two experts differ only in
-    the backbone and the GoogLeNet gate reads the same (128, 6, 6) maps per region. (A ResNet
+    The two experts differ only in the backbone (both end in the 1x1/128 conv + BN + ReLU),
+    and the GoogLeNet gate reads the same (128, 6, 6) maps per region. (A ResNet
     "C4" detector runs layer4 on every region instead: 75 M multiply-adds per 6x6 region, 19 G
     for a step's 256 regions, over four times the backbone's 4.3 G for the step's two
     240 x 320 images.)"""
     backbone = ResNet18Backbone(in_channels=in_channels, relu_dropout=relu_dropout)
-    return FastRCNNExpert(
-        backbone, _googlenet_head(backbone, fc_dropout, relu_dropout, num_classes, "align"))
+    return FastRCNNExpert(backbone, _googlenet_head(backbone, fc_dropout, relu_dropout,
+                                                    num_classes, "align", conv_channels=None))
 
 
 ARCHITECTURES: dict[str, Callable[..., FastRCNNExpert]] = {

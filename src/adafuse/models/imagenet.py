@@ -1,8 +1,11 @@
 """ImageNet initialisation: torchvision's ImageNet weights mapped onto adafuse's backbones.
 
 The paper fine-tunes its RGB experts from ImageNet weights. Two architectures have a mapping
-(`IMAGENET_SOURCES`); only the backbone is initialised, the region head keeps its seeded
-initialisation:
+(`IMAGENET_SOURCES`); only the backbone is initialised, and only up to its last layer: both
+backbones end in ``reduce`` (a 1x1/128 conv + BN + ReLU, the GoogLeNet-xxs head's conv moved
+before RoI pooling), which has no counterpart in torchvision's networks and, like the region
+head, keeps its seeded initialisation (`ImageNetSource.no_counterpart`; `load_imagenet_weights`
+reports what was loaded and what was not):
 
 * ``googlenet-xxs-bn-align`` from torchvision's GoogLeNet, ``GoogLeNet_Weights.IMAGENET1K_V1``.
   Its layers up to inception 4a are GoogLeNet-xxs's, each a ``BasicConv2d`` (bias-free conv,
@@ -20,10 +23,11 @@ initialisation:
 
   torchvision's "5x5" branch is 3x3 (a known slip of its port); ours is a true 5x5, so the 3x3
   kernel goes into the centre of a zero 5x5 kernel, which with padding 2 instead of 1
-  computes the same function. inception 4b-5b, the auxiliary classifiers and fc are dropped.
+  computes the same function. inception 4b-5b, the auxiliary classifiers and fc are dropped;
+  ``reduce`` stays as initialised.
 * ``resnet18-align`` from ``ResNet18_Weights.IMAGENET1K_V1``: `ResNet18Backbone` is built from
   torchvision's own modules, so conv1, bn1 and layer1-3 keep their names; layer4 and fc are
-  dropped.
+  dropped; ``reduce`` stays as initialised.
 
 Input convention. adafuse's experts read BGR in 0-255 units less the pixel means (the data
 layer's ``PIXEL_MEANS_BGR``, passed in as ``pixel_means_bgr``: models never import data code);
@@ -70,6 +74,7 @@ from ..core.errors import AdafuseError
 
 __all__ = [
     "GOOGLENET_MODULES",
+    "NO_COUNTERPART",
     "IMAGENET_MEAN",
     "IMAGENET_SOURCES",
     "IMAGENET_STD",
@@ -77,6 +82,7 @@ __all__ = [
     "ImageNetWeightsUnavailable",
     "fetch_imagenet_state",
     "fold_input_normalisation",
+    "format_imagenet_report",
     "googlenet_to_xxs",
     "imagenet_backbone_state",
     "imagenet_cache_file",
@@ -100,6 +106,8 @@ GOOGLENET_MODULES: dict[str, str] = {
        for block in ("inception3a", "inception3b", "inception4a")
        for theirs, ours in _INCEPTION_BRANCHES.items()},
 }
+# Our backbones' layers with no torchvision counterpart: the 1x1/128 conv both end in.
+NO_COUNTERPART = ("reduce",)
 # A BasicConv2d's parts -> their index in our ConvReLU Sequential (conv, bn, relu, dropout).
 _BASIC_CONV_PARTS = {"conv": "0", "bn": "1"}
 
@@ -141,6 +149,9 @@ class ImageNetSource:
         convert: torchvision state dict -> our backbone's state dict (unfolded).
         first_conv: our backbone's first conv weight (3 input channels, bias-free).
         first_norm: the BatchNorm2d after it (its ``running_mean`` takes the fold's constant).
+        no_counterpart: our backbone's top-level modules that ``convert`` gives nothing for;
+            they keep their initialisation (every other backbone tensor must come from the
+            file).
     """
 
     weights: str
@@ -149,6 +160,7 @@ class ImageNetSource:
     convert: Callable[[Mapping[str, Tensor]], dict[str, Tensor]]
     first_conv: str
     first_norm: str
+    no_counterpart: tuple[str, ...] = NO_COUNTERPART
 
 
 IMAGENET_SOURCES: dict[str, ImageNetSource] = {
@@ -281,13 +293,15 @@ def load_imagenet_weights(model: nn.Module, arch: str, *, pixel_means_bgr: Seque
                           progress: bool = False) -> dict[str, Any]:
     """Initialise ``model.backbone`` (an expert of architecture ``arch`` on 3-channel input)
     from torchvision's ImageNet weights, mapped and folded (`imagenet_backbone_state`); the
-    head keeps its values.
+    backbone's layers without a counterpart (``reduce``) and the head keep their values.
 
-    Returns a report like `adafuse.engine.checkpoint.load_matching_weights`'s: the cache
-    file, its sha256, ``source`` (the torchvision weights name and URL), the expert's tensor
-    names loaded and those kept. AdafuseError for an architecture without a mapping, an
-    input that is not 3-channel, unavailable weights (`ImageNetWeightsUnavailable`), or a
-    state dict that does not fit the backbone exactly.
+    Returns a report like `adafuse.engine.checkpoint.load_matching_weights`'s: ``file`` (the
+    cache file), ``sha256``, ``source`` (the torchvision weights name and URL), ``loaded``
+    and ``kept`` (the expert's tensor names, sorted), and ``backbone_kept`` (the backbone's
+    tensors among ``kept``); `format_imagenet_report` makes one line of it. AdafuseError for
+    an architecture without a mapping, an input that is not 3-channel, unavailable weights
+    (`ImageNetWeightsUnavailable`), or a state dict that does not give every other backbone
+    tensor with its shape.
     """
     source = imagenet_source(arch)
     if int(model.in_channels) != 3:
@@ -295,13 +309,33 @@ def load_imagenet_weights(model: nn.Module, arch: str, *, pixel_means_bgr: Seque
                            f"expert reads {model.in_channels} channels")
     state, file = fetch_imagenet_state(arch, progress=progress)
     mapped = imagenet_backbone_state(arch, state, pixel_means_bgr=pixel_means_bgr)
-    try:
-        model.backbone.load_state_dict(mapped, strict=True)
-    except RuntimeError as exc:
-        raise AdafuseError(f"{file}: torchvision's {source.weights} does not fit the {arch} "
-                           f"backbone ({exc})") from None
+    ours = model.backbone.state_dict()
+    own = {k for k in ours if k.split(".")[0] in source.no_counterpart}
+    missing = sorted(set(ours) - own - set(mapped))
+    extra = sorted((set(mapped) - set(ours)) | (set(mapped) & own))
+    misfit = sorted(k for k in set(mapped) & set(ours) if mapped[k].shape != ours[k].shape)
+    if missing or extra or misfit:
+        raise AdafuseError(
+            f"{file}: torchvision's {source.weights} does not fit the {arch} backbone "
+            f"(missing: {', '.join(missing) or 'none'}; unexpected: {', '.join(extra) or 'none'}"
+            f"; other shapes: {', '.join(misfit) or 'none'})")
+    model.backbone.load_state_dict({**ours, **mapped}, strict=True)
     loaded = sorted(f"backbone.{name}" for name in mapped)
     url = torchvision.models.get_weight(source.weights).url
     return {"file": str(file), "sha256": hashlib.sha256(file.read_bytes()).hexdigest(),
-            "source": f"torchvision {source.weights} ({url})",
-            "loaded": loaded, "kept": sorted(set(model.state_dict()) - set(loaded))}
+            "source": f"torchvision {source.weights} ({url})", "loaded": loaded,
+            "kept": sorted(set(model.state_dict()) - set(loaded)),
+            "backbone_kept": sorted(f"backbone.{name}" for name in own)}
+
+
+def format_imagenet_report(report: Mapping[str, Any]) -> str:
+    """One line of a `load_imagenet_weights` report: how many backbone tensors came from
+    which file, and which were not loaded (by module), the head's count."""
+    kept = report["backbone_kept"]
+    modules = sorted({".".join(k.split(".")[:2]) for k in kept})
+    head = len(report["kept"]) - len(kept)
+    total = len(report["loaded"]) + len(kept)
+    return (f"initialised {len(report['loaded'])} of {total} backbone tensors from "
+            f"{report['file']}, {report['source']}; not loaded (no ImageNet counterpart, "
+            f"from scratch): {', '.join(modules) or 'none'} ({len(kept)} tensors) and the "
+            f"head ({head} tensors)")
