@@ -4,9 +4,12 @@ backbone's achieved GFLOP/s next to this machine's matrix-multiply GFLOP/s, and 
     .venv/bin/python benchmarks/expert_speed.py                # 2 CPU threads (the default)
     .venv/bin/python benchmarks/expert_speed.py --threads 4 --device cuda
 
-The region head scores the default ~10k sliding windows of a 640x480 frame (in chunks of
-``--chunk`` regions, so GoogLeNet-xxs's 512x6x6 pooled maps of 10k regions, 0.7 GB, need not
-exist at once). FLOPs are counted by `torch.utils.flop_counter.FlopCounterMode` (multiply-add =
+The region head scores the default sliding windows of a 640x480 frame in one call, as
+`adafuse evaluate` does, which takes the head's separable path (the first layer computed once
+per feature-map cell, `FastRCNNHead.DEDUP_MIN_REGIONS`); ``--chunk N`` splits them into calls of
+N regions instead, and N of at most that threshold measures the generic path (pool every
+region, then the layers), whose pooled maps would otherwise not fit at once.
+FLOPs are counted by `torch.utils.flop_counter.FlopCounterMode` (multiply-add =
 2 FLOPs; convolutions and matrix products only). Training speed: full steps (2 images, 128
 regions, forward, backward, SGD) on random images with 3 people each. Timing is the median of
 ``--repeats`` runs after one warm-up run. Prints a table; nothing is asserted.
@@ -66,7 +69,7 @@ def forward_times(arch: str, device: torch.device, repeats: int, chunk: int) -> 
     fmap = model.backbone(image)
 
     def head() -> None:
-        for part in torch.split(proposals, chunk):
+        for part in torch.split(proposals, chunk or len(proposals)):
             out = model.head(fmap, [part])
             torch.softmax(out.class_logits, dim=1)
 
@@ -111,7 +114,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     parser.add_argument("--device", default="cpu", help="cpu or cuda")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per measurement")
-    parser.add_argument("--chunk", type=int, default=2048, help="regions per head call")
+    parser.add_argument("--chunk", type=int, default=0,
+                        help="regions per head call (0: all at once, the separable path)")
     parser.add_argument("--train-steps", type=int, default=3, help="timed training steps")
     parser.add_argument("--arch", nargs="*", default=list(ARCHITECTURES),
                         help="architectures to measure")
