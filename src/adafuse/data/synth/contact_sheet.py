@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 
 from adafuse.data.encoders import depth_to_jet
-from adafuse.data.synth.frames import CONDITIONS
+from adafuse.data.synth.statistics import dataset_conditions
 
 COUNTED = (60, 220, 60)
 IGNORED = (255, 150, 0)
@@ -58,7 +58,7 @@ def write_contact_sheet(data: dict[str, Any], root: str | Path, out: str | Path,
         by_condition[img["conditions"]["label"]].append(img)
 
     rows = []
-    for cond in CONDITIONS:
+    for cond in dataset_conditions(data):
         imgs = by_condition.get(cond, [])
         test = [i for i in imgs if i["split"] == "test"]
         pool = test if len(test) >= per_condition else imgs

@@ -37,6 +37,13 @@ from adafuse.data.annotations import (
 from adafuse.data.synth.contact_sheet import write_contact_sheet
 from adafuse.data.synth.frames import CONDITIONS, GroundTruthPolicy, generate_frames
 from adafuse.data.synth.geometry import Intrinsics
+from adafuse.data.synth.hallway import (
+    HALLWAY_CONDITIONS,
+    HallwaySpec,
+    generate_hallway_frames,
+    hallway_info,
+    hallway_specs,
+)
 from adafuse.data.synth.sequences import FPS, PRESETS, SPLITS, SequenceSpec, sequence_specs
 from adafuse.data.synth.statistics import format_statistics, write_people_figure
 
@@ -73,7 +80,9 @@ class SynthConfig:
         if len(counts) != 3 or min(counts) < 1:
             raise AdafuseError(
                 f"--worlds needs three counts >= 1 (train, val, test), got {counts}")
-        base = tuple(f for n, f in zip(counts, p.frames, strict=True) for _ in range(n))
+        # Per sequence; a hallway world has one sequence per sensor.
+        base = tuple(f for n, f in zip(counts, p.frames, strict=True)
+                     for _ in range(n * p.cameras))
         per_seq = base
         steps = (p.frame_step,) * len(base)
         if frames is not None:
@@ -90,12 +99,30 @@ class SynthConfig:
         width, height = size if size is not None else (p.width, p.height)
         if width < 64 or height < 48 or width > 4096 or height > 4096:
             raise AdafuseError(f"--size must be between 64x48 and 4096x4096, got {width}x{height}")
+        if p.scene == "hallway" and width >= height:
+            raise AdafuseError(
+                f"the hallway preset's sensors are mounted vertically: --size must be portrait "
+                f"(width < height), e.g. 240x320, got {width}x{height}")
         return cls(preset, seed, counts, tuple(int(n) for n in per_seq),
                    tuple(int(s) for s in steps), width, height)
 
-    def specs(self) -> tuple[SequenceSpec, ...]:
+    @property
+    def hallway(self) -> bool:
+        return PRESETS[self.preset].scene == "hallway"
+
+    def specs(self) -> tuple[SequenceSpec, ...] | tuple[HallwaySpec, ...]:
         """The sequences, in the order of ``frames`` and ``frame_steps``."""
+        if self.hallway:
+            p = PRESETS[self.preset]
+            # The preset's durations, so --frames samples the same seconds of each world.
+            return hallway_specs(self.sequences, tuple(f * p.frame_step / FPS for f in p.frames))
         return sequence_specs(self.sequences, self.seed)
+
+    def intrinsics(self) -> Intrinsics:
+        """The colour camera's intrinsics (the depth sensor is registered to it)."""
+        if self.hallway:
+            return Intrinsics.kinect_portrait(self.width, self.height)
+        return Intrinsics.kinect_like(self.width, self.height)
 
     @classmethod
     def from_dict(cls, d: dict) -> SynthConfig:
@@ -130,14 +157,14 @@ def _write_sequence(job: tuple) -> tuple[str, int]:
     root, cfg_dict, seq_index, counter = job
     cfg = SynthConfig.from_dict(cfg_dict)
     spec = cfg.specs()[seq_index]
-    k = Intrinsics.kinect_like(cfg.width, cfg.height)
+    k = cfg.intrinsics()
     root = Path(root)
     (root / "rgb" / spec.name).mkdir(parents=True, exist_ok=True)
     (root / "depth" / spec.name).mkdir(parents=True, exist_ok=True)
     records = root / "_records" / f"{spec.name}.jsonl"
     with open(records, "w") as fh:
-        frames = generate_frames(spec, cfg.frames[seq_index], cfg.frame_steps[seq_index], k,
-                                 cfg.seed)
+        make = generate_hallway_frames if isinstance(spec, HallwaySpec) else generate_frames
+        frames = make(spec, cfg.frames[seq_index], cfg.frame_steps[seq_index], k, cfg.seed)
         for frame in frames:
             stem = f"{frame.index:06d}.png"
             rgb_rel = f"rgb/{spec.name}/{stem}"
@@ -221,18 +248,23 @@ def _write_sequence_shared(job: tuple) -> tuple[str, int]:
 
 def _write_annotations(root: Path, cfg: SynthConfig) -> None:
     """Stream the per-sequence records into one COCO file, in sequence then frame order."""
-    k = Intrinsics.kinect_like(cfg.width, cfg.height)
+    k = cfg.intrinsics()
     specs = cfg.specs()
     splits: dict[str, list[str]] = {split: [] for split in SPLITS}
     for spec in specs:
         splits[spec.split].append(spec.name)
+    description = (f"{DATASET_NAME} hallway: three fixed vertical RGB-D sensors, people "
+                   "passing (RGB-D People's set-up)" if cfg.hallway
+                   else f"{DATASET_NAME}: synthetic changing-conditions RGB-D people")
+    info = {"description": description,
+            "version": FORMAT_VERSION, "generator": SIM_GENERATOR, "seed": cfg.seed,
+            "preset": cfg.preset, "capture_fps": FPS,
+            "frame_steps": dict(zip([s.name for s in specs], cfg.frame_steps, strict=True)),
+            "times_of_day": {s.name: s.time_of_day for s in specs}}
+    if cfg.hallway:
+        info["rig"] = hallway_info()
     header = {
-        "info": {"description": f"{DATASET_NAME}: synthetic changing-conditions RGB-D people",
-                 "version": FORMAT_VERSION, "generator": SIM_GENERATOR, "seed": cfg.seed,
-                 "preset": cfg.preset, "capture_fps": FPS,
-                 "frame_steps": dict(zip([s.name for s in specs], cfg.frame_steps,
-                                         strict=True)),
-                 "times_of_day": {s.name: s.time_of_day for s in specs}},
+        "info": info,
         "licenses": [],
         "categories": [{"id": 1, "name": "person", "supercategory": "person"}],
         "modalities": {"rgb": {"folder": "rgb", "encoding": "png, 8-bit RGB"},
@@ -241,7 +273,7 @@ def _write_annotations(root: Path, cfg: SynthConfig) -> None:
         "intrinsics": {"width": k.width, "height": k.height, "fx": k.fx, "fy": k.fy,
                        "cx": k.cx, "cy": k.cy},
         "splits": splits,
-        "condition_labels": list(CONDITIONS),
+        "condition_labels": list(HALLWAY_CONDITIONS if cfg.hallway else CONDITIONS),
         "ignore_policy": asdict(GroundTruthPolicy()),
     }
     image_id = ann_id = 0

@@ -52,6 +52,13 @@ class Intrinsics:
         scale = width / 640.0
         return cls(width, height, 525.0 * scale, 525.0 * scale, width / 2.0, height / 2.0)
 
+    @classmethod
+    def kinect_portrait(cls, width: int, height: int) -> Intrinsics:
+        """The same camera mounted vertically, its image turned upright: fx = fy = 525 at
+        480x640 (portrait), scaled with the height (the sensor's long side)."""
+        scale = height / 640.0
+        return cls(width, height, 525.0 * scale, 525.0 * scale, width / 2.0, height / 2.0)
+
 
 def camera_rotation(yaw: float, pitch: float, roll: float) -> np.ndarray:
     """Camera-to-world rotation for a robot heading ``yaw`` (radians, 0 = north, positive = left).

@@ -92,16 +92,48 @@ class WalkPath:
         pos = self.start + frac * seg
         direction = seg if forward else -seg
         heading = float(np.arctan2(direction[1], direction[0]))
-        stride = 0.75 + 0.35 * self.speed  # metres per step pair grows with speed
-        phase = self.phase0 + 2 * np.pi * travelled / stride
-        return pos, heading, float(phase)
+        return pos, heading, gait_phase(self.phase0, travelled, self.speed)
+
+
+def gait_phase(phase0: float, travelled: float, speed: float) -> float:
+    """Gait phase (radians) after ``travelled`` metres at ``speed`` m/s."""
+    stride = 0.75 + 0.35 * speed  # metres per step pair grows with speed
+    return float(phase0 + 2 * np.pi * travelled / stride)
+
+
+@dataclass
+class PolylinePath:
+    """A path of straight legs through ``points`` (N, 2) world xy, walked back and forth
+    (ping-pong) at ``speed`` m/s > 0: round a corner, e.g. out of a side corridor and down a
+    hallway. ``phase0`` and ``time0`` as in `WalkPath`."""
+
+    points: np.ndarray
+    speed: float
+    phase0: float
+    time0: float
+
+    def state(self, time: float) -> tuple[np.ndarray, float, float]:
+        """Position (2,), heading (radians) and gait phase at ``time`` seconds."""
+        legs = np.diff(self.points, axis=0)
+        lengths = np.linalg.norm(legs, axis=1)
+        total = float(lengths.sum())
+        travelled = (time + self.time0) * self.speed
+        cycle = travelled % (2 * total)
+        forward = cycle < total
+        along = cycle if forward else 2 * total - cycle
+        k = min(int(np.searchsorted(np.cumsum(lengths), along, side="right")), len(legs) - 1)
+        into = along - float(lengths[:k].sum())
+        pos = self.points[k] + legs[k] * (into / lengths[k])
+        direction = legs[k] if forward else -legs[k]
+        heading = float(np.arctan2(direction[1], direction[0]))
+        return pos, heading, gait_phase(self.phase0, travelled, self.speed)
 
 
 @dataclass
 class Person:
     person_id: int
     appearance: PersonAppearance
-    path: WalkPath
+    path: WalkPath | PolylinePath
     zone: int
     _materials: dict | None = field(default=None, repr=False)
 

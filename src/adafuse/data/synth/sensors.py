@@ -53,7 +53,7 @@ class Illumination:
     ambient_ir: np.ndarray  # (H, W) sunlight-like ambient infrared, relative to full sun
 
 
-def _shadowed(points: np.ndarray, direction: np.ndarray, boxes: list[AxisBox],
+def sun_shadowed(points: np.ndarray, direction: np.ndarray, boxes: list[AxisBox],
               casters: list[tuple[np.ndarray, float]]) -> np.ndarray:
     """(N,) bool: the ray from each point towards the sun hits a building or a person.
 
@@ -120,7 +120,7 @@ def illuminate(geo: GeometryBuffers, light: Lighting, boxes: list[AxisBox],
             geo.normal[::2, ::2] @ light.sun_direction.astype(np.float32) > 0)
         ys, xs = np.nonzero(lit_half)
         pts = geo.world[::2, ::2][ys, xs].astype(np.float64)
-        shade_half[ys, xs] = ~_shadowed(pts, light.sun_direction, boxes, casters)
+        shade_half[ys, xs] = ~sun_shadowed(pts, light.sun_direction, boxes, casters)
     street = STREET_ALBEDO * (light.sky_lux + 0.5 * light.sun_lux) / np.pi
     radiance = np.empty((h, w, 3), np.float32)
     sun_fraction = np.empty((h, w), np.float32)

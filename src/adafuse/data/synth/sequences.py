@@ -92,19 +92,23 @@ def sequence_specs(counts: tuple[int, int, int], seed: int) -> tuple[SequenceSpe
 
 @dataclass(frozen=True)
 class Preset:
-    """sequences: (train, val, test) routes, one world each. frames: kept frames per route of
-    each split. frame_step: the dataset keeps every frame_step-th frame of the 30 Hz stream
-    (the real data is annotated at 30 Hz; sparser presets cover a route in fewer frames)."""
+    """sequences: (train, val, test) worlds (routes), one world each. frames: kept frames per
+    sequence of each split. frame_step: the dataset keeps every frame_step-th frame of the
+    30 Hz stream (the real data is annotated at 30 Hz; sparser presets cover a route in fewer
+    frames). scene: ``inoutdoor`` (a robot's route, this module) or ``hallway`` (three fixed
+    sensors, hallway.py); cameras: sequences per world (one per sensor)."""
 
     sequences: tuple[int, int, int]
     frames: tuple[int, int, int]
     frame_step: int
     width: int
     height: int
+    scene: str = "inoutdoor"
+    cameras: int = 1
 
     def frames_per_sequence(self) -> tuple[int, ...]:
         return tuple(f for n, f in zip(self.sequences, self.frames, strict=True)
-                     for _ in range(n))
+                     for _ in range(n * self.cameras))
 
 
 PRESETS = {
@@ -115,6 +119,10 @@ PRESETS = {
     # 28,800 frames at 30 Hz (the real InOutDoor has 8,605), routes of 20 s.
     "full": Preset(sequences=(32, 8, 8), frames=(600, 600, 600), frame_step=1, width=640,
                    height=480),
+    # RGB-D People's set-up: 12 + 4 + 4 hallways seen by three vertical sensors (portrait),
+    # 2.4 s (train) or 2 s of each kept at 10 Hz: 1,344 frames, flow spans 0.1 s.
+    "hallway": Preset(sequences=(12, 4, 4), frames=(24, 20, 20), frame_step=3, width=480,
+                      height=640, scene="hallway", cameras=3),
 }
 
 

@@ -17,12 +17,19 @@ from adafuse.data.synth.frames import CONDITIONS
 NEAR_LIMIT_M = 8.0
 
 
+def dataset_conditions(data: dict) -> tuple[str, ...]:
+    """The dataset's condition labels in its own order (``condition_labels``; InOutDoor-Sim's
+    four for a dataset that does not list them)."""
+    return tuple(data.get("condition_labels") or CONDITIONS)
+
+
 def split_condition_table(data: dict) -> dict[str, dict[str, tuple[int, int]]]:
     """split -> condition label -> (frames, counted people)."""
     label_of = {img["id"]: img["conditions"]["label"] for img in data["images"]}
+    labels = dataset_conditions(data)
     table: dict[str, dict[str, list[int]]] = {}
     for img in data["images"]:
-        row = table.setdefault(img["split"], {c: [0, 0] for c in CONDITIONS})
+        row = table.setdefault(img["split"], {c: [0, 0] for c in labels})
         row[img["conditions"]["label"]][0] += 1
     split_of = {img["id"]: img["split"] for img in data["images"]}
     for a in data["annotations"]:
@@ -67,16 +74,20 @@ def format_statistics(data: dict) -> str:
     tods = {}
     for img in data["images"]:
         tods.setdefault(img["split"], set()).add(img["conditions"]["time_of_day"])
-    lines = [f"{'split':5s}  " + "  ".join(f"{c:>17s}" for c in CONDITIONS)
+    lines = [f"{'split':5s}  " + "  ".join(f"{c:>17s}" for c in dataset_conditions(data))
              + "   (frames / counted people)"]
     for split, row in table.items():
         cells = "  ".join(f"{f'{f} / {n}':>17s}" for f, n in row.values())
         lines.append(f"{split:5s}  {cells}   {', '.join(sorted(tods[split]))}")
     s = people_summary(data)
     if s["counted"]:
+        # Without outdoor frames (the hallway) every far person is one out of depth range.
+        far = (f"{100 * s['far_outdoor']:.0f}% beyond 8 m outdoors"
+               if "outdoor" in dataset_conditions(data)
+               else f"{100 * (1 - s['within_8m']):.0f}% beyond 8 m (no depth)")
         lines.append(
             f"counted people: {s['counted']}, {100 * s['within_8m']:.0f}% within 8 m, "
-            f"{100 * s['far_outdoor']:.0f}% beyond 8 m outdoors, median box "
+            f"{far}, median box "
             f"{100 * s['median_height_frac']:.0f}% of the image height, median distance "
             f"{s['median_distance_m']:.1f} m")
     return "\n".join(lines)

@@ -79,17 +79,20 @@ class World:
         return screen_bounds(door.corners(), pose, grid, clip_to_image=True)
 
 
-def _rgb(rng: np.random.Generator, lo: float, hi: float) -> tuple[float, float, float]:
+def random_rgb(rng: np.random.Generator, lo: float, hi: float) -> tuple[float, float, float]:
+    """A linear RGB albedo, each channel uniform in [lo, hi]."""
     return tuple(float(v) for v in rng.uniform(lo, hi, 3))
 
 
-def _poster_colors(rng: np.random.Generator) -> np.ndarray:
+def poster_colors(rng: np.random.Generator) -> np.ndarray:
+    """(4, 3) colours of a poster of a person: background, skin, shirt, trousers."""
     app = PersonAppearance.sample(rng)
-    bg = np.array(_rgb(rng, 0.4, 0.9), np.float32)
+    bg = np.array(random_rgb(rng, 0.4, 0.9), np.float32)
     return np.stack([bg, app.skin, app.shirt, app.trousers])
 
 
-def _statue(rng: np.random.Generator, x: float, y: float, zone: int) -> list[SceneObject]:
+def statue(rng: np.random.Generator, x: float, y: float, zone: int) -> list[SceneObject]:
+    """A stone person (a depth and RGB distractor) on a 0.3 m plinth centred at (x, y)."""
     stone = np.full(3, rng.uniform(0.35, 0.65), np.float32)
     app = PersonAppearance.sample(rng)
     app.skin = app.hair = app.shirt = app.shirt2 = app.trousers = app.shoes = stone
@@ -102,12 +105,13 @@ def _statue(rng: np.random.Generator, x: float, y: float, zone: int) -> list[Sce
     return parts + [base]
 
 
-def _coat_stand(rng: np.random.Generator, x: float, y: float) -> list[SceneObject]:
-    wood = Material(albedo=_rgb(rng, 0.15, 0.35), ir=0.4)
+def coat_stand(rng: np.random.Generator, x: float, y: float) -> list[SceneObject]:
+    """A 1.8 m coat stand at (x, y) with one to three coats: person-sized blobs."""
+    wood = Material(albedo=random_rgb(rng, 0.15, 0.35), ir=0.4)
     objs = [SceneObject(VerticalCylinder(np.array([x, y]), 0.025, 0.0, 1.8), wood),
             SceneObject(VerticalCylinder(np.array([x, y]), 0.22, 0.0, 0.03), wood)]
     for _ in range(int(rng.integers(1, 4))):
-        coat = np.array(_rgb(rng, 0.02, 0.4), np.float32)
+        coat = np.array(random_rgb(rng, 0.02, 0.4), np.float32)
         c = np.array([x + rng.uniform(-0.12, 0.12), y + rng.uniform(-0.12, 0.12),
                       rng.uniform(1.15, 1.45)])
         objs.append(SceneObject(
@@ -116,12 +120,13 @@ def _coat_stand(rng: np.random.Generator, x: float, y: float) -> list[SceneObjec
     return objs
 
 
-def _plant(rng: np.random.Generator, x: float, y: float, zone: int) -> list[SceneObject]:
+def plant(rng: np.random.Generator, x: float, y: float, zone: int) -> list[SceneObject]:
+    """A potted plant at (x, y), 1.1-1.9 m tall."""
     pot_h = rng.uniform(0.3, 0.5)
     height = rng.uniform(1.1, 1.9)
     return [
         SceneObject(VerticalCylinder(np.array([x, y]), 0.22, 0.0, pot_h),
-                    Material(albedo=_rgb(rng, 0.2, 0.6), ir=0.5, zone=zone)),
+                    Material(albedo=random_rgb(rng, 0.2, 0.6), ir=0.5, zone=zone)),
         SceneObject(Ellipsoid(np.array([x, y, pot_h + (height - pot_h) / 2]), np.eye(3),
                               np.array([0.3, 0.3, (height - pot_h) / 2])),
                     Material(albedo=(0.08, 0.25, 0.06), ir=0.55, pattern="foliage", zone=zone)),
@@ -254,9 +259,9 @@ def build_world(rng: np.random.Generator, y_start: float, y_end: float, door_y: 
 def _add_corridor(rng: np.random.Generator, s: list[SceneObject], hw: float, y0: float,
                   y1: float, has_door: bool) -> None:
     h = CORRIDOR_HEIGHT
-    tile_a, tile_b = _rgb(rng, 0.35, 0.7), _rgb(rng, 0.2, 0.5)
+    tile_a, tile_b = random_rgb(rng, 0.35, 0.7), random_rgb(rng, 0.2, 0.5)
     floor = Material(albedo=tile_a, second=tile_b, pattern="checker", period=0.6, ir=0.45)
-    wall = Material(albedo=_rgb(rng, 0.45, 0.85), ir=0.6, grain=0.05)
+    wall = Material(albedo=random_rgb(rng, 0.45, 0.85), ir=0.6, grain=0.05)
     s.append(SceneObject(AxisRect(2, 0.0, (-hw, y0), (hw, y1)), floor))
     s.append(SceneObject(AxisRect(2, h, (-hw, y0), (hw, y1)),
                          Material(albedo=(0.8, 0.8, 0.78), ir=0.6)))
@@ -278,35 +283,36 @@ def _add_corridor(rng: np.random.Generator, s: list[SceneObject], hw: float, y0:
         kind = rng.random()
         if kind < 0.25:  # a door in the side wall (wood, or glass that gives depth holes)
             glass = rng.random() < 0.3
-            mat = Material(albedo=(0.1, 0.12, 0.13) if glass else _rgb(rng, 0.2, 0.5),
+            mat = Material(albedo=(0.1, 0.12, 0.13) if glass else random_rgb(rng, 0.2, 0.5),
                            ir=0.01 if glass else 0.45)
             s.append(SceneObject(AxisRect(0, x_wall, (y, 0.0), (y + 1.0, 2.1)), mat))
             y += 1.0
         elif kind < 0.45:  # poster, often of a person
             if rng.random() < 0.6:
-                mat = PosterMaterial(colors=_poster_colors(rng), u_axis=1, u0=y, z0=0.6)
+                mat = PosterMaterial(colors=poster_colors(rng), u_axis=1, u0=y, z0=0.6)
             else:
-                mat = Material(albedo=_rgb(rng, 0.1, 0.9), ir=0.5)
+                mat = Material(albedo=random_rgb(rng, 0.1, 0.9), ir=0.5)
             s.append(SceneObject(AxisRect(0, x_wall - side * 0.005, (y, 0.6), (y + 0.8, 2.2)), mat))
             y += 0.8
         elif kind < 0.6:  # pillar
             xc = side * (hw - 0.25)
             s.append(SceneObject(AxisBox(np.array([xc - 0.22, y, 0.0]),
                                          np.array([xc + 0.22, y + 0.44, h])),
-                                 Material(albedo=_rgb(rng, 0.4, 0.8), ir=0.6)))
+                                 Material(albedo=random_rgb(rng, 0.4, 0.8), ir=0.6)))
         elif kind < 0.72:  # bench or cabinet
             depth = rng.uniform(0.4, 0.6)
             top = rng.uniform(0.45, 1.9)
             x_in = side * (hw - depth)
             lo = np.array([min(x_in, side * hw), y, 0.0])
             hi = np.array([max(x_in, side * hw), y + rng.uniform(0.8, 2.0), top])
-            s.append(SceneObject(AxisBox(lo, hi), Material(albedo=_rgb(rng, 0.1, 0.6), ir=0.45)))
+            s.append(SceneObject(AxisBox(lo, hi),
+                                 Material(albedo=random_rgb(rng, 0.1, 0.6), ir=0.45)))
         elif kind < 0.82:
-            s.extend(_coat_stand(rng, side * (hw - 0.35), y + 0.3))
+            s.extend(coat_stand(rng, side * (hw - 0.35), y + 0.3))
         elif kind < 0.94:
-            s.extend(_plant(rng, side * (hw - 0.35), y + 0.3, ZONE_INDOOR))
+            s.extend(plant(rng, side * (hw - 0.35), y + 0.3, ZONE_INDOOR))
         else:
-            s.extend(_statue(rng, side * (hw - 0.55), y + 0.5, ZONE_INDOOR))
+            s.extend(statue(rng, side * (hw - 0.55), y + 0.5, ZONE_INDOOR))
         y += rng.uniform(1.5, 4.5)
 
 
@@ -328,7 +334,7 @@ def _add_street(rng: np.random.Generator, world: World, y0: float, y1: float) ->
             depth = rng.uniform(8, 15)
             xs = sorted((side * b, side * (b + depth)))
             box = AxisBox(np.array([xs[0], y, 0.0]), np.array([xs[1], y + length, height]))
-            facade = Material(albedo=_rgb(rng, 0.25, 0.7), second=(0.05, 0.06, 0.08),
+            facade = Material(albedo=random_rgb(rng, 0.25, 0.7), second=(0.05, 0.06, 0.08),
                               pattern="windows", ir=0.55, zone=out)
             s.append(SceneObject(box, facade))
             world.buildings.append(box)
@@ -336,7 +342,7 @@ def _add_street(rng: np.random.Generator, world: World, y0: float, y1: float) ->
                 yb = y + rng.uniform(1, max(1.5, length - 3))
                 s.append(SceneObject(
                     AxisRect(0, side * (b - 0.01), (yb, 0.5), (yb + 1.0, 2.5)),
-                    PosterMaterial(colors=_poster_colors(rng), u_axis=1, u0=yb, z0=0.5,
+                    PosterMaterial(colors=poster_colors(rng), u_axis=1, u0=yb, z0=0.5,
                                    width=1.0, height=2.0, zone=out)))
             y += length + rng.uniform(2, 8)
         # Street furniture on the sidewalk: trees, lamp posts, sign poles, bins, statues, cars.
@@ -356,20 +362,20 @@ def _add_street(rng: np.random.Generator, world: World, y0: float, y1: float) ->
             elif kind < 0.5:
                 s.append(SceneObject(VerticalCylinder(np.array([x, y]), 0.07, 0.0,
                                                       rng.uniform(3.5, 5.5)),
-                                     Material(albedo=_rgb(rng, 0.15, 0.4), ir=0.5, zone=out)))
+                                     Material(albedo=random_rgb(rng, 0.15, 0.4), ir=0.5, zone=out)))
             elif kind < 0.65:
                 s.append(SceneObject(VerticalCylinder(np.array([x, y]), 0.04, 0.0, 2.5),
                                      Material(albedo=(0.5, 0.5, 0.5), ir=0.5, zone=out)))
             elif kind < 0.72:
                 s.append(SceneObject(VerticalCylinder(np.array([x, y]), 0.3, 0.0, 1.0),
-                                     Material(albedo=_rgb(rng, 0.05, 0.3), ir=0.4, zone=out)))
+                                     Material(albedo=random_rgb(rng, 0.05, 0.3), ir=0.4, zone=out)))
             elif kind < 0.78:
-                s.extend(_statue(rng, side * (r + 4.0), y, out))
+                s.extend(statue(rng, side * (r + 4.0), y, out))
             elif kind < 0.85:
-                s.extend(_plant(rng, side * (b - 0.5), y, out))
+                s.extend(plant(rng, side * (b - 0.5), y, out))
             else:  # parked car at the kerb: body and a dark glass cabin
                 xc = side * (r - 1.0)
-                paint = _rgb(rng, 0.05, 0.8)
+                paint = random_rgb(rng, 0.05, 0.8)
                 lo = np.array([xc - 0.9, y, 0.25])
                 hi = np.array([xc + 0.9, y + 4.3, 1.05])
                 s.append(SceneObject(AxisBox(lo, hi),
