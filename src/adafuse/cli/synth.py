@@ -5,6 +5,10 @@ street at midday or dusk, with shaking (motion blur), each sequence in a world o
 rendered with physically motivated camera and depth sensor models. Every split (train, val,
 test) has every condition and both times of day. Writes PNG frames, a COCO annotations.json and
 a contact sheet. The same seed gives byte-identical output.
+
+--preset hallway imitates RGB-D People instead: three fixed, vertically mounted sensors
+(portrait images, one sequence each) in a university hallway, people walking past, crossing
+and standing, the lamps switched on or off in the evening, a cloud passing the sun by day.
 """
 
 from __future__ import annotations
@@ -30,10 +34,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     synth.add_argument("--frames", type=positive_int, default=None,
                        help="total frames, split over the sequences like the preset")
     synth.add_argument("--worlds", default=None, metavar="TRAIN,VAL,TEST",
-                       help="sequences (one world each) per split, e.g. 16,4,4 (default: the "
-                       "preset's). The val and test worlds do not depend on the train count.")
+                       help="worlds per split, e.g. 16,4,4 (default: the preset's), one "
+                       "sequence each (hallway: three, one per sensor). The val and test worlds "
+                       "do not depend on the train count.")
     synth.add_argument("--size", default=None, metavar="WxH",
-                       help="image size, e.g. 320x240 (default: the preset's)")
+                       help="image size, e.g. 320x240 (default: the preset's; hallway: "
+                       "portrait, e.g. 240x320)")
     synth.add_argument("--workers", type=positive_int, default=None,
                        help="processes rendering sequences in parallel (default: CPU count)")
     synth.add_argument("--overwrite", action="store_true",

@@ -125,6 +125,7 @@ def capture_hallway(hall: Hallway, timeline: LightingTimeline, camera: int, n_fr
     grid = RayGrid(intrinsics, margin_x=intrinsics.width // 2, margin_y=intrinsics.height // 2)
     exposure = ExposureState()
     still = (0.0, 0.0)  # yaw and pitch rates, rad/s
+    lamps_before = None
     for i in range(n_frames):
         time = i * frame_step / FPS
         rng = np.random.default_rng(np.random.SeedSequence([*noise_key, i]))
@@ -153,6 +154,9 @@ def capture_hallway(hall: Hallway, timeline: LightingTimeline, camera: int, n_fr
             "time_of_day": timeline.time_of_day,
             "camera": camera,
             "lamps_on": light.lamp_lux > 0,
+            # Switched since the previous kept frame: the exposure is off for a frame or two
+            # and the brightness change breaks optical flow there.
+            "lamps_switched": lamps_before is not None and lamps_before != (light.lamp_lux > 0),
             "sun": bool(timeline.sun_lux > 0 and light.sun_lux > 0.5 * timeline.sun_lux),
             "sunlit_fraction": round(sunlit, 3),
             "illuminance_lux": round(scene_lux, 2),
@@ -160,5 +164,14 @@ def capture_hallway(hall: Hallway, timeline: LightingTimeline, camera: int, n_fr
             "gain": round(shot.gain, 3),
             "blur_px": round(shot.blur_px, 2),
         }
+        lamps_before = light.lamp_lux > 0
         people = annotate_people(geo, present, intrinsics, policy)
+        # Per person, the fraction of its visible pixels in sun strong enough to blind depth.
+        owner = geo.person.ravel().astype(np.int64) + 1
+        pixels = np.bincount(owner, minlength=len(hall.people) + 1)
+        in_sun = np.bincount(owner, weights=(lit.ambient_ir >= SUNLIT_MIN_IR).ravel(),
+                             minlength=len(hall.people) + 1)
+        for person in people:
+            pid = person["track_id"] + 1
+            person["sunlit_fraction"] = round(float(in_sun[pid] / pixels[pid]), 3)
         yield Frame(i, round(time, 4), shot.image, depth_mm, conditions, people)

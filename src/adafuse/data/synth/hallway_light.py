@@ -4,7 +4,7 @@ Units as in sensors.py: illuminance in lux, radiance in cd/m^2, seconds. Each se
 `LightingTimeline` (drawn per world, shared by its three sensors) that says what the light
 is at every instant:
 
-* ``day``: a clear sky outside (8,000-16,000 lx) and a low sun (15-35 degrees up, within 55
+* ``day``: a clear sky outside (8,000-16,000 lx) and a low sun (15-35 degrees up, within 35
   degrees of the window wall's normal), so sun patches lie across the floor and on the people
   who walk through them; once per sequence a small cloud passes the sun: its edge covers the
   sun over 0.2-0.5 s from 25-40% of the sequence, keeps it covered for 15-25% of the
@@ -119,8 +119,9 @@ def draw_timeline(time_of_day: str, duration_s: float, window_side: float,
                                 bool(rng.random() < 0.5), float(rng.uniform(200, 500)), base,
                                 float(rng.uniform(0.5, 10.0)), 0.0, (0.0, 0.0, -1.0))
     elevation = np.radians(rng.uniform(15, 35))
-    # Horizontal direction out through the window wall, within 55 degrees of its normal.
-    azimuth = np.radians(rng.uniform(-55, 55)) + (0.0 if window_side > 0 else np.pi)
+    # Horizontal direction out through the window wall, within 35 degrees of its normal, so
+    # the patches lie on the floor beside their windows, also near the rig.
+    azimuth = np.radians(rng.uniform(-35, 35)) + (0.0 if window_side > 0 else np.pi)
     sun = (float(np.cos(elevation) * np.cos(azimuth)), float(np.cos(elevation) * np.sin(azimuth)),
            float(np.sin(elevation)))
     ramp = float(rng.uniform(0.2, 0.5))

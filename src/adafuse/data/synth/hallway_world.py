@@ -132,7 +132,7 @@ def _windows(rng: np.random.Generator, far_y: float, height: float,
         sill = rng.uniform(0.8, 1.1)
         top = min(height - 0.3, rng.uniform(2.3, 2.8))
     out = []
-    y = rng.uniform(0.5, 2.0)
+    y = rng.uniform(-1.5, 0.5)  # from beside the rig: its sun patches fall in front of it
     while y + width < far_y - 1.0:
         # A window that runs into a junction is cut back to 0.3 m from its corner.
         for a, b in _segments(y, y + width, [(a - 0.3, b + 0.3) for a, b in gaps]):
