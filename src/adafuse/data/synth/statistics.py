@@ -85,9 +85,13 @@ def format_statistics(data: dict) -> str:
         far = (f"{100 * s['far_outdoor']:.0f}% beyond 8 m outdoors"
                if "outdoor" in dataset_conditions(data)
                else f"{100 * (1 - s['within_8m']):.0f}% beyond 8 m (no depth)")
+        # Synthetic people say whether they walk; converted real ones do not.
+        counted = [a for a in data["annotations"] if not a.get("ignore")]
+        walking = (f", {100 * np.mean([a['walking'] for a in counted]):.0f}% walking"
+                   if all("walking" in a for a in counted) else "")
         lines.append(
-            f"counted people: {s['counted']}, {100 * s['within_8m']:.0f}% within 8 m, "
-            f"{far}, median box "
+            f"counted people: {s['counted']} ({s['counted'] / len(data['images']):.1f} per "
+            f"frame){walking}, {100 * s['within_8m']:.0f}% within 8 m, {far}, median box "
             f"{100 * s['median_height_frac']:.0f}% of the image height, median distance "
             f"{s['median_distance_m']:.1f} m")
     return "\n".join(lines)
