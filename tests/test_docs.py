@@ -22,6 +22,18 @@ def test_parameter_tables_match_the_code(model):
         assert float(rows[f.name]) == pytest.approx(float(f.default)), f.name
 
 
+def test_presets_table_matches_the_code():
+    from adafuse.data.synth.sequences import PRESETS
+
+    rows = re.findall(r"^\| `(\w+)` \| ([\d, ]+) \| ([\d, ]+) \| [^|]+ \| (\d+)x(\d+) \| (\d+) \|$",
+                      DOC.read_text(), flags=re.M)
+    table = {name: (tuple(map(int, worlds.split(","))), tuple(map(int, frames.split(","))),
+                    (int(w), int(h)), int(total))
+             for name, worlds, frames, w, h, total in rows}
+    assert table == {name: (p.sequences, p.frames, (p.width, p.height),
+                            sum(p.frames_per_sequence())) for name, p in PRESETS.items()}
+
+
 # The README and the current docs (not the dated lab pages, which are records of their day)
 # name only modules, objects and files that exist.
 ROOT = DOC.parents[1]

@@ -296,7 +296,7 @@ def hallway_people(rng: np.random.Generator, hall: Hallway, duration_s: float) -
     0.8-1.6 m/s; ``duration_s`` only keeps crossers near their junction.
 
     Densities per m^2 of hallway floor, and per junction (the one near the rig busier), are
-    set so that about three quarters of the counted people are within the depth sensor's
+    set so that about four fifths of the counted people are within the depth sensor's
     8 m and about three quarters walk (measured: docs/dataset.md, "The hallway preset")."""
     people: list[Person] = []
 
