@@ -42,6 +42,15 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                        "portrait, e.g. 240x320)")
     synth.add_argument("--workers", type=positive_int, default=None,
                        help="processes rendering sequences in parallel (default: CPU count)")
+    synth.add_argument("--domain-randomisation", action="store_true",
+                       help="randomise the worlds: procedural textures on walls, floors, "
+                       "facades, ground and clothes, the light's colour temperature and "
+                       "intensity, distractors (posts, signs, bins, trees, window frames, vans, "
+                       "tripods, coat racks, railings), varied builds and bags; off by "
+                       "default (the presets keep their bytes); route presets only")
+    synth.add_argument("--texture-dir", default=None, metavar="DIR",
+                       help="with --domain-randomisation: also use the images in DIR "
+                       "(people-free photographs) as textures")
     synth.add_argument("--overwrite", action="store_true",
                        help="replace an existing InOutDoor-Sim dataset in --out")
     synth.add_argument("--no-contact-sheet", action="store_true",
@@ -63,7 +72,8 @@ def run(args: argparse.Namespace) -> int:
     size = parse_size(args.size) if args.size else None
     worlds = parse_worlds(args.worlds) if args.worlds else None
     cfg = SynthConfig.resolve(preset=args.preset, seed=args.seed, frames=args.frames, size=size,
-                              worlds=worlds)
+                              worlds=worlds, domain_randomisation=args.domain_randomisation,
+                              texture_dir=args.texture_dir)
     start = time.perf_counter()
     ann = generate_dataset(args.out, cfg, overwrite=args.overwrite, workers=args.workers,
                            progress=not args.quiet, contact_sheet=not args.no_contact_sheet)

@@ -44,6 +44,7 @@ from adafuse.data.synth.hallway import (
     hallway_info,
     hallway_specs,
 )
+from adafuse.data.synth.randomize import DomainRandomisation
 from adafuse.data.synth.sequences import FPS, PRESETS, SPLITS, SequenceSpec, sequence_specs
 from adafuse.data.synth.statistics import format_statistics, write_people_figure
 
@@ -65,11 +66,18 @@ class SynthConfig:
     frame_steps: tuple[int, ...]  # per sequence: keep every n-th frame of the 30 Hz stream
     width: int
     height: int
+    # Domain randomisation (randomize.py), None = off: then neither synth_config.json nor
+    # annotations.json mentions it and every file keeps the bytes it had before it existed.
+    domain_randomisation: DomainRandomisation | None = None
 
     @classmethod
     def resolve(cls, preset: str = "default", seed: int = 0, frames: int | None = None,
                 size: tuple[int, int] | None = None,
-                worlds: tuple[int, int, int] | None = None) -> SynthConfig:
+                worlds: tuple[int, int, int] | None = None,
+                domain_randomisation: bool = False,
+                texture_dir: str | Path | None = None) -> SynthConfig:
+        if texture_dir is not None and not domain_randomisation:
+            raise AdafuseError("--texture-dir needs --domain-randomisation")
         if preset not in PRESETS:
             raise AdafuseError(
                 f"unknown preset {preset!r}; choose one of: {', '.join(PRESETS)}")
@@ -103,8 +111,14 @@ class SynthConfig:
             raise AdafuseError(
                 f"the hallway preset's sensors are mounted vertically: --size must be portrait "
                 f"(width < height), e.g. 240x320, got {width}x{height}")
+        randomisation = None
+        if domain_randomisation:
+            if p.scene == "hallway":
+                raise AdafuseError("--domain-randomisation is not available for the hallway "
+                                   "preset yet; use a route preset (tiny, default, full)")
+            randomisation = DomainRandomisation.resolve(texture_dir)
         return cls(preset, seed, counts, tuple(int(n) for n in per_seq),
-                   tuple(int(s) for s in steps), width, height)
+                   tuple(int(s) for s in steps), width, height, randomisation)
 
     @property
     def hallway(self) -> bool:
@@ -126,7 +140,17 @@ class SynthConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> SynthConfig:
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+        values = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        values["domain_randomisation"] = DomainRandomisation.from_dict(
+            d.get("domain_randomisation"))
+        return cls(**values)
+
+    def to_dict(self) -> dict:
+        """The settings as synth_config.json records them (no randomisation key when off)."""
+        d = asdict(self)
+        if d["domain_randomisation"] is None:
+            del d["domain_randomisation"]
+        return d
 
 
 def parse_worlds(text: str) -> tuple[int, int, int]:
@@ -163,8 +187,12 @@ def _write_sequence(job: tuple) -> tuple[str, int]:
     (root / "depth" / spec.name).mkdir(parents=True, exist_ok=True)
     records = root / "_records" / f"{spec.name}.jsonl"
     with open(records, "w") as fh:
-        make = generate_hallway_frames if isinstance(spec, HallwaySpec) else generate_frames
-        frames = make(spec, cfg.frames[seq_index], cfg.frame_steps[seq_index], k, cfg.seed)
+        if isinstance(spec, HallwaySpec):
+            frames = generate_hallway_frames(spec, cfg.frames[seq_index],
+                                             cfg.frame_steps[seq_index], k, cfg.seed)
+        else:
+            frames = generate_frames(spec, cfg.frames[seq_index], cfg.frame_steps[seq_index],
+                                     k, cfg.seed, randomisation=cfg.domain_randomisation)
         for frame in frames:
             stem = f"{frame.index:06d}.png"
             rgb_rel = f"rgb/{spec.name}/{stem}"
@@ -194,7 +222,7 @@ def generate_dataset(out: str | Path, cfg: SynthConfig, overwrite: bool = False,
         n_seq = len(cfg.frames)
         workers = workers or min(n_seq, os.cpu_count() or 1)
         total = sum(cfg.frames)
-        cfg_dict = asdict(cfg)
+        cfg_dict = cfg.to_dict()
         # In a log file (not a terminal) a bar that redraws ten times a second is noise.
         bar = tqdm(total=total, desc="synth", unit="frame", disable=not progress,
                    mininterval=0.1 if sys.stderr.isatty() else 5.0)
@@ -263,6 +291,8 @@ def _write_annotations(root: Path, cfg: SynthConfig) -> None:
             "times_of_day": {s.name: s.time_of_day for s in specs}}
     if cfg.hallway:
         info["rig"] = hallway_info()
+    if cfg.domain_randomisation is not None:
+        info["domain_randomisation"] = asdict(cfg.domain_randomisation)
     header = {
         "info": info,
         "licenses": [],

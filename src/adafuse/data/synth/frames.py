@@ -9,6 +9,7 @@ import numpy as np
 
 from adafuse.data.annotations import SIM_CONDITIONS
 from adafuse.data.synth.geometry import Intrinsics, Pose, RayGrid, camera_rotation
+from adafuse.data.synth.randomize import DomainRandomisation, randomise_world
 from adafuse.data.synth.render import ZONE_INDOOR, GeometryBuffers, render
 from adafuse.data.synth.sensors import (
     DepthSensorModel,
@@ -81,14 +82,19 @@ DARK_LUX_RANGE = (0.3, 3.0)
 # People the robot meets at close range, per second of route (besides the background crowd).
 MEETINGS_PER_SECOND = 0.6
 BACKGROUND_PEOPLE_PER_METRE = 0.04
+INDOOR_TINT = (1.15, 1.0, 0.78)  # tungsten lamps
 
 
 def generate_frames(spec: SequenceSpec, n_frames: int, frame_step: int,
                     intrinsics: Intrinsics, seed: int,
                     policy: GroundTruthPolicy | None = None,
                     camera: RGBCameraModel | None = None,
-                    depth_model: DepthSensorModel | None = None) -> Iterator[Frame]:
-    """Yield the frames of one sequence; the same arguments always give the same pixels."""
+                    depth_model: DepthSensorModel | None = None,
+                    randomisation: DomainRandomisation | None = None) -> Iterator[Frame]:
+    """Yield the frames of one sequence; the same arguments always give the same pixels.
+
+    ``randomisation``: domain randomisation (`randomize.py`) on top of the world, or None.
+    """
     policy = policy or GroundTruthPolicy()
     camera = camera or RGBCameraModel()
     depth_model = depth_model or DepthSensorModel()
@@ -102,6 +108,11 @@ def generate_frames(spec: SequenceSpec, n_frames: int, frame_step: int,
                                meetings_per_second=MEETINGS_PER_SECOND)
     light_const = sequence_lighting(spec, world_rng)
     dark_lux = float(np.exp(world_rng.uniform(*np.log(DARK_LUX_RANGE))))
+    indoor_tint, lux_scale = np.array(INDOOR_TINT, np.float32), 1.0
+    if randomisation is not None:
+        dr = randomise_world(world, randomisation, (seed, *spec.world), spec.time_of_day)
+        light_const = dr.apply(light_const)
+        indoor_tint, lux_scale = dr.indoor_tint(), dr.indoor_scale
     grid = RayGrid(intrinsics, margin_x=intrinsics.width // 2, margin_y=intrinsics.height // 2)
     exposure = ExposureState()
     blur_threshold = policy.blur_frac * intrinsics.width
@@ -117,11 +128,11 @@ def generate_frames(spec: SequenceSpec, n_frames: int, frame_step: int,
         objects, present = world.objects_at(time, np.array([state.x, state.y]), state.yaw)
         geo = render(objects, pose, grid, outdoor_portal=world.portal(pose, grid))
         seg = state.segment
-        indoor_lux = dark_lux if seg.indoor_lux < 50 else seg.indoor_lux
+        indoor_lux = (dark_lux if seg.indoor_lux < 50 else seg.indoor_lux) * lux_scale
         # A closed door lets no daylight in (world.DOOR_OPENS_AT).
         door_y = world.door_y if world.door_open(np.array([state.x, state.y])) else np.inf
         light = Lighting(indoor_lux=indoor_lux, door_y=door_y,
-                         indoor_tint=np.array([1.15, 1.0, 0.78], np.float32), **light_const)
+                         indoor_tint=indoor_tint, **light_const)
         casters = [(np.append(p.position(time), p.appearance.height / 2), p.appearance.height)
                    for p in present]
         lit = illuminate(geo, light, world.buildings, casters)

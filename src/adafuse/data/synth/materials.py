@@ -16,17 +16,24 @@ from numba import njit
 _NOISE_SIZE = 256
 
 
-def _make_noise() -> np.ndarray:
-    """Tileable smooth value noise in [-1, 1], fixed for the generator (not seeded per dataset)."""
-    rng = np.random.default_rng(20160101)
-    octaves = []
-    for cells, weight in ((8, 0.5), (32, 0.3), (128, 0.2)):
+def tileable_noise(rng: np.random.Generator, size: int,
+                   octaves: tuple[tuple[int, float], ...]) -> np.ndarray:
+    """Tileable smooth value noise (size, size) in [-1, 1]: per (cells, weight) octave a
+    Gaussian grid of cells x cells upsampled bicubically (wrapped), summed and normalised."""
+    layers = []
+    for cells, weight in octaves:
         coarse = rng.standard_normal((cells, cells)).astype(np.float32)
         tiled = np.tile(coarse, (3, 3))
-        up = cv2.resize(tiled, (3 * _NOISE_SIZE, 3 * _NOISE_SIZE), interpolation=cv2.INTER_CUBIC)
-        octaves.append(weight * up[_NOISE_SIZE : 2 * _NOISE_SIZE, _NOISE_SIZE : 2 * _NOISE_SIZE])
-    noise = np.sum(octaves, axis=0)
+        up = cv2.resize(tiled, (3 * size, 3 * size), interpolation=cv2.INTER_CUBIC)
+        layers.append(weight * up[size : 2 * size, size : 2 * size])
+    noise = np.sum(layers, axis=0)
     return (noise / np.abs(noise).max()).astype(np.float32)
+
+
+def _make_noise() -> np.ndarray:
+    """Tileable smooth value noise in [-1, 1], fixed for the generator (not seeded per dataset)."""
+    return tileable_noise(np.random.default_rng(20160101), _NOISE_SIZE,
+                          ((8, 0.5), (32, 0.3), (128, 0.2)))
 
 
 NOISE = _make_noise()

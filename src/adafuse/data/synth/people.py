@@ -150,7 +150,7 @@ class Person:
         )
 
 
-def _segment(a: np.ndarray, b: np.ndarray, side: np.ndarray, r_side: float, r_front: float,
+def limb_segment(a: np.ndarray, b: np.ndarray, side: np.ndarray, r_side: float, r_front: float,
              overlap: float = 0.02) -> Ellipsoid:
     axis_z = b - a
     length = float(np.linalg.norm(axis_z))
@@ -219,14 +219,14 @@ def body_parts(app: PersonAppearance, pos: np.ndarray, heading: float, phase: fl
     parts: list[tuple[Ellipsoid, Material]] = []
     for name in ("r", "l"):
         hip, knee, ankle = (j + shift for j in joints[name])
-        parts.append((_segment(hip, knee, side, 0.062 * h * b, 0.07 * h * b), trousers))
-        parts.append((_segment(knee, ankle, side, 0.042 * h * b, 0.045 * h * b), trousers))
+        parts.append((limb_segment(hip, knee, side, 0.062 * h * b, 0.07 * h * b), trousers))
+        parts.append((limb_segment(knee, ankle, side, 0.042 * h * b, 0.045 * h * b), trousers))
         toe = ankle + 0.13 * h * fwd - np.array([0, 0, foot_h * 0.5])
-        parts.append((_segment(ankle - 0.03 * h * fwd, toe, side, 0.03 * h, 0.022 * h), shoes))
+        parts.append((limb_segment(ankle - 0.03 * h * fwd, toe, side, 0.03 * h, 0.022 * h), shoes))
 
     pel = pelvis + shift
     shoulder_c = pel + (0.82 - 0.53) * h * up
-    parts.append((_segment(pel - 0.02 * h * up, shoulder_c + 0.01 * h * up, side,
+    parts.append((limb_segment(pel - 0.02 * h * up, shoulder_c + 0.01 * h * up, side,
                            0.125 * h * b, 0.075 * h * b), shirt))
     shoulder_half = 0.115 * h * b
     upper_arm, fore_arm = 0.17 * h, 0.16 * h
@@ -235,8 +235,8 @@ def body_parts(app: PersonAppearance, pos: np.ndarray, heading: float, phase: fl
         swing = amp * 0.35 * np.sin(ph)
         elbow = sh + upper_arm * limb_dir(swing) + sgn * 0.012 * h * side
         wrist = elbow + fore_arm * limb_dir(swing + 0.15 + amp * 0.25 * (1 + np.sin(ph)) / 2)
-        parts.append((_segment(sh, elbow, side, 0.033 * h * b, 0.035 * h * b), sleeve))
-        parts.append((_segment(elbow, wrist, side, 0.027 * h * b, 0.028 * h * b), sleeve))
+        parts.append((limb_segment(sh, elbow, side, 0.033 * h * b, 0.035 * h * b), sleeve))
+        parts.append((limb_segment(elbow, wrist, side, 0.027 * h * b, 0.028 * h * b), sleeve))
     head_c = pel + (0.93 - 0.53) * h * up
     head = Ellipsoid(center=head_c, axes=np.stack([side, np.cross(up, side), up], axis=1),
                      radii=np.array([0.056 * h, 0.064 * h, 0.068 * h]))

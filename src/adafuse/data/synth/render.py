@@ -103,6 +103,7 @@ def render(objects: list[SceneObject], pose: Pose, grid: RayGrid,
 
     # Per-object tables, with a sentinel row 0 for "nothing hit" (the sky).
     rows: list[np.ndarray] = [np.zeros(PARAM_SIZE)]
+    row_materials: list = [None]
     material_row: dict[int, int] = {}
     mat_of_obj = np.zeros(len(objects) + 1, np.int32)
     zone_of_obj = np.full(len(objects) + 1, ZONE_SKY, np.int8)
@@ -112,6 +113,7 @@ def render(objects: list[SceneObject], pose: Pose, grid: RayGrid,
         if key not in material_row:
             material_row[key] = len(rows)
             rows.append(obj.material.params())
+            row_materials.append(obj.material)
         mat_of_obj[i + 1] = material_row[key]
         zone_of_obj[i + 1] = obj.material.zone
         person_of_obj[i + 1] = obj.person
@@ -119,6 +121,10 @@ def render(objects: list[SceneObject], pose: Pose, grid: RayGrid,
     zone = zone_of_obj[owner]
     person = person_of_obj[owner]
     albedo, ir = shade_pixels(mat_of_obj[owner], world, np.stack(rows))
+    # Domain randomisation's textured materials (randomize.TexturedMaterial) carry a bank.
+    banks = [m.bank for m in row_materials if getattr(m, "bank", None) is not None]
+    if banks:
+        banks[0].apply(albedo, mat_of_obj[owner], world, tgt.normal, depth, row_materials, k.fx)
     return GeometryBuffers(
         depth=depth, normal=tgt.normal, albedo=albedo, ir=ir, zone=zone, world=world,
         person=person, rays_world=rays_img, ray_length=grid.ray_length, amodal=amodal,

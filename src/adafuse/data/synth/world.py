@@ -45,6 +45,7 @@ class World:
     static: list[SceneObject] = field(default_factory=list)
     people: list[Person] = field(default_factory=list)
     buildings: list[AxisBox] = field(default_factory=list)  # shadow casters outdoors
+    distractors: list[SceneObject] = field(default_factory=list)  # domain randomisation's
 
     def door_open(self, camera_xy: np.ndarray) -> bool:
         return bool(np.isfinite(self.door_y) and camera_xy[1] >= self.door_y - DOOR_OPENS_AT)
