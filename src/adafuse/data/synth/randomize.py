@@ -82,6 +82,18 @@ def _colour(rng: np.random.Generator, lo: float = 0.05, hi: float = 0.8) -> np.n
     return rng.uniform(lo, hi, 3).astype(np.float32)
 
 
+def _pair(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Two colours of a pattern: a colour and a darker shade of it (70%) or another colour,
+    at least 1.6 times darker, so that the pattern shows."""
+    c1 = _colour(rng, 0.25, 0.9)
+    if rng.random() < 0.7:
+        c2 = c1 * rng.uniform(0.15, 0.55) + _colour(rng, 0.0, 0.08)
+    else:
+        c2 = _colour(rng, 0.02, 0.8)
+        c2 = c2 * min(1.0, float(c1.mean() / (1.6 * c2.mean())))
+    return c1, c2.astype(np.float32)
+
+
 def _mix(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
     return a + (b - a) * t[..., None]
 
@@ -95,10 +107,10 @@ def procedural_texture(kind: str, rng: np.random.Generator, size: int = TEXTURE_
                        ) -> np.ndarray:
     """(size, size, 3) tileable linear RGB of pattern ``kind`` (one of `KINDS`)."""
     u, v = _coords(size)
-    c1, c2 = _colour(rng), _colour(rng)
+    c1, c2 = _pair(rng)
     n = tileable_noise(rng, size, ((4, 0.5), (16, 0.3), (64, 0.2)))
     if kind == "noise":
-        octaves = tuple((cells, float(rng.uniform(0.2, 1.0))) for cells in (2, 4, 8, 16, 32, 64))
+        octaves = tuple((cells, float(rng.uniform(0.3, 1.0))) for cells in (4, 8, 16, 32, 64, 128))
         t = 0.5 + 0.5 * tileable_noise(rng, size, octaves)
         return _mix(c1, c2, t)
     if kind == "stripes":
