@@ -24,6 +24,7 @@ from adafuse.data.synth.randomize import (
     TextureBank,
     TexturedMaterial,
     kelvin_rgb,
+    randomise_people,
 )
 from adafuse.data.synth.render import SceneObject, render
 from adafuse.data.synth.world import World
@@ -198,3 +199,17 @@ def test_texture_dir_needs_the_flag_and_hallway_is_refused(tmp_path):
         _small(texture_dir=tmp_path)
     with pytest.raises(AdafuseError, match="hallway"):
         SynthConfig.resolve(preset="hallway", domain_randomisation=True)
+
+
+def test_randomised_people_carry_bags_and_vary_in_build():
+    rng = np.random.default_rng(0)
+    people = [Person(i, PersonAppearance.sample(rng),
+                     WalkPath(np.array([0.0, 5.0]), np.array([0.0, 9.0]), 1.0, 0.0, 0.0), 0)
+              for i in range(40)]
+    assert all(len(p.parts(0.0)) == 13 for p in people)  # the presets' bodies
+    builds = [p.appearance.build for p in people]
+    randomise_people(people, np.random.default_rng(1))
+    counts = {len(p.parts(0.0)) for p in people}
+    assert counts == {13, 14}
+    assert {p.appearance.bag for p in people} == {"", "backpack", "shoulder"}
+    assert [p.appearance.build for p in people] != builds

@@ -35,6 +35,9 @@ class PersonAppearance:
     trousers: np.ndarray
     shoes: np.ndarray
     long_sleeves: bool
+    # Domain randomisation's (randomize.randomise_people); the presets carry no bag.
+    bag: str = ""  # "", "backpack" or "shoulder"
+    bag_colour: tuple[float, float, float] = (0.1, 0.1, 0.1)
 
     @classmethod
     def sample(cls, rng: np.random.Generator) -> PersonAppearance:
@@ -178,7 +181,7 @@ def clothing_materials(app: PersonAppearance, zone: int) -> dict[str, Material]:
         "shoes": m(app.shoes),
         "hair": Material(albedo=tuple(float(v) for v in app.hair), ir=0.18, zone=zone,
                          grain=0.15),
-    }
+    } | ({"bag": m(np.asarray(app.bag_colour), grain=0.08)} if app.bag else {})
 
 
 def body_parts(app: PersonAppearance, pos: np.ndarray, heading: float, phase: float,
@@ -245,4 +248,18 @@ def body_parts(app: PersonAppearance, pos: np.ndarray, heading: float, phase: fl
     hair_c = head_c + 0.012 * h * up - 0.012 * h * fwd
     parts.append((Ellipsoid(center=hair_c, axes=head.axes,
                             radii=np.array([0.058 * h, 0.062 * h, 0.06 * h])), hair))
+    if app.bag:
+        parts.append((_bag(app, pel, shoulder_c, fwd, side, up), mats["bag"]))
     return [SceneObject(shape=s, material=mat, person=person) for s, mat in parts]
+
+
+def _bag(app: PersonAppearance, pelvis: np.ndarray, shoulder_c: np.ndarray, fwd: np.ndarray,
+         side: np.ndarray, up: np.ndarray) -> Ellipsoid:
+    """A backpack behind the upper torso or a shoulder bag at the right hip."""
+    h, b = app.height, app.build
+    axes = np.stack([side, fwd, up], axis=1)
+    if app.bag == "backpack":
+        c = shoulder_c - 0.1 * h * up - (0.075 * h * b + 0.045) * fwd
+        return Ellipsoid(center=c, axes=axes, radii=np.array([0.1 * h * b, 0.06, 0.13 * h]))
+    c = pelvis + (0.125 * h * b + 0.04) * side + 0.03 * h * up
+    return Ellipsoid(center=c, axes=axes, radii=np.array([0.045, 0.14, 0.1]))

@@ -283,6 +283,18 @@ def texture_world(world, bank: TextureBank, rng: np.random.Generator) -> None:
         obj.material = new
 
 
+def randomise_people(people, rng: np.random.Generator) -> None:
+    """Builds from 0.72 to 1.44 (the build factor times 0.85-1.2); a backpack (20%) or a
+    shoulder bag (15%) of a cloth-like colour."""
+    for person in people:
+        app = person.appearance
+        app.build = float(app.build * rng.uniform(0.85, 1.2))
+        kind = rng.random()
+        app.bag = "backpack" if kind < 0.2 else "shoulder" if kind < 0.35 else ""
+        app.bag_colour = tuple(float(v) for v in rng.uniform(0.02, 0.6, 3))
+        person._materials = None
+
+
 def texture_clothes(people, bank: TextureBank, rng: np.random.Generator) -> None:
     """Textured shirts and trousers (60% of each), via the people's material cache."""
     for person in people:
@@ -358,5 +370,6 @@ def randomise_world(world, settings: DomainRandomisation, key: tuple[int, ...],
     bank = TextureBank.draw(rng, settings)
     add_distractors(world, rng)
     texture_world(world, bank, rng)
+    randomise_people(world.people, rng)
     texture_clothes(world.people, bank, rng)
     return light
