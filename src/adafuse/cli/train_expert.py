@@ -21,6 +21,7 @@ from .common import add_command, add_run_options, positive_float, positive_int
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from adafuse.data.flow import FLOW_METHODS
     from adafuse.data.modalities import MODALITIES
+    from adafuse.data.negatives import DEFAULT_NEGATIVE_FRACTION
     from adafuse.engine.stages import OPTIMIZERS
     from adafuse.engine.train_expert import ARCH_SOLVER_DEFAULTS, LR_SCHEDULES, RECIPES
     from adafuse.models import IMAGENET_SOURCES
@@ -77,6 +78,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "$TORCH_HOME/hub/checkpoints, or downloaded there), for --arch "
                    f"{' and '.join(IMAGENET_SOURCES)} on 3-channel input; an error, not "
                    "training from scratch, where they cannot be had")
+    neg = p.add_argument_group(
+        "negatives", "people-free photographs as extra background frames (--modality rgb only)")
+    neg.add_argument("--negative-images", metavar="DIR", default=None,
+                     help="a folder of people-free RGB photographs (the images directly in it, "
+                     "not its subfolders; each must be readable by OpenCV): drawn in place of "
+                     "training frames, cropped at the frame's aspect ratio, resized to its "
+                     "size and augmented like it; every region of them is background. Their "
+                     "names and sha256 go into config.json; default: none")
+    neg.add_argument("--negative-fraction", type=float, default=None, metavar="F",
+                     help="fraction of the training frames drawn that negatives replace "
+                     f"(default {DEFAULT_NEGATIVE_FRACTION} with --negative-images)")
     aug = p.add_argument_group(
         "augmentation", "training images only; colour jitter touches camera channels (RGB), "
         "never jet depth or flow, whose colours are measurements; flips negate flow's "
@@ -122,7 +134,8 @@ def run(args: argparse.Namespace) -> int:
         checkpoint_every=args.checkpoint_every, log_every=args.log_every, workers=args.workers,
         flow_method=args.flow_method, hard_negative_fraction=args.hard_negative_fraction,
         hard_negative_pool=args.hard_negative_pool,
-        init_weights=args.init_weights,
+        init_weights=args.init_weights, negative_images=args.negative_images,
+        negative_fraction=args.negative_fraction,
         **(AUGMENTATION_OFF if args.no_augment else dict(
             augment_flip=args.flip, augment_hue_degrees=args.hue_jitter,
             augment_saturation=args.saturation_jitter,

@@ -49,6 +49,7 @@ from adafuse.data.augment import TrainAugmentation
 from adafuse.data.flow import FlowSettings
 from adafuse.data.loader import Batch, DetectionDataset, collate_samples
 from adafuse.data.modalities import PIXEL_MEANS_BGR, get_modality
+from adafuse.data.negatives import DEFAULT_NEGATIVE_FRACTION, NegativeMix, scan_negative_images
 from adafuse.detector import RegionPipeline
 from adafuse.engine.checkpoint import load_matching_weights, save_weights
 from adafuse.engine.common import run_distributed
@@ -187,6 +188,11 @@ class TrainExpertConfig(SolverSettings, SamplingSettings, LoopSettings):
     # real data; IMAGENET ("imagenet"): the backbone from torchvision's ImageNet weights
     # (adafuse.models.imagenet; a file named so is "./imagenet"). None = from scratch (seeded).
     init_weights: str | None = None
+    # People-free RGB photographs (adafuse.data.negatives): a folder whose images replace
+    # ``negative_fraction`` of the training frames drawn (DEFAULT_NEGATIVE_FRACTION when the
+    # folder is given). None = no negatives (the fraction too, so older runs compare equal).
+    negative_images: str | None = None
+    negative_fraction: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -211,6 +217,8 @@ def build_train_config(**settings: Any) -> TrainExpertConfig:
             f"unknown --arch {arch!r}; choose one of {', '.join(ARCHITECTURES)}"
         )
     get_modality(str(settings.get("modality")))
+    if settings.get("negative_images") is not None and settings.get("negative_fraction") is None:
+        settings["negative_fraction"] = DEFAULT_NEGATIVE_FRACTION
     for key, value in ARCH_SOLVER_DEFAULTS[arch].items():
         if settings.get(key) is None:
             settings[key] = value
@@ -226,6 +234,13 @@ def build_train_config(**settings: Any) -> TrainExpertConfig:
         (0 <= cfg.warmup_iters < cfg.iters, "--warmup-iters must be in [0, --iters)"),
         (cfg.first_conv_lr_mult > 0, "--first-conv-lr-mult must be positive"),
         (0 < cfg.scale <= 4, "--scale must be in (0, 4]"),
+        (cfg.negative_fraction is None or cfg.negative_images is not None,
+         "--negative-fraction needs --negative-images DIR"),
+        (cfg.negative_images is None or cfg.modality == "rgb",
+         f"--negative-images is for --modality rgb only: its people-free photographs are RGB, "
+         f"and a {cfg.modality} expert has no people-free {cfg.modality} frames to go with them"),
+        (cfg.negative_fraction is None or 0 < cfg.negative_fraction < 1,
+         "--negative-fraction must be in (0, 1)"),
     ])
     try:
         training_augmentation(cfg)
@@ -477,6 +492,13 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
                if cfg.test_eval else None)
     resolved = resolved_config(cfg, device=device, world=world,
                                flow_method_resolved=train_ds.flow_settings.method)
+    train_set: DetectionDataset | NegativeMix = train_ds
+    if cfg.negative_images is not None:  # recorded, and compared on --resume
+        train_set = NegativeMix(train_ds, scan_negative_images(cfg.negative_images),
+                                float(cfg.negative_fraction or 0))
+        resolved.update(train_set.negatives.record())
+        if main:
+            print(train_set.describe())
 
     # Same initial weights on every rank (DDP also broadcasts rank 0's at wrap time).
     torch.manual_seed(cfg.seed)
@@ -505,8 +527,11 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
         # A cosine schedule ends at --iters: changing it would change the weights.
         resumable = RESUMABLE_KEYS - ({"iters"} if cfg.lr_schedule == "cosine" else set())
         # "imagenet" is a name, not a path: compared as it is.
-        paths = {"data", "out"} | ({"init_weights"} if cfg.init_weights != IMAGENET else set())
-        ckpt = restore_checkpoint(ckpt_path, settings=cfg.to_dict(), resumable=resumable,
+        paths = {"data", "out", "negative_images"} | (
+            {"init_weights"} if cfg.init_weights != IMAGENET else set())
+        settings = {**cfg.to_dict(), **{k: resolved[k] for k in ("negative_images_sha256",)
+                                        if k in resolved}}
+        ckpt = restore_checkpoint(ckpt_path, settings=settings, resumable=resumable,
                                   path_keys=paths, model=model,
                                   optimizer=optimizer, scheduler=scheduler, what="model")
         start = ckpt.step
@@ -534,12 +559,14 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
                                max_images=cfg.max_eval_images)["all"].ap
 
     trainer = Trainer(config=cfg, model=model, optimizer=optimizer, scheduler=scheduler,
-                      train_set=train_ds, collate_fn=collate_samples, step_fn=step_loss,
+                      train_set=train_set, collate_fn=collate_samples, step_fn=step_loss,
                       evaluate=validation_ap, log_fields=LOG_FIELDS, run_config=resolved,
                       device=device, rank=rank, world=world,
                       name=f"train {cfg.arch}/{cfg.modality}",
                       train_set_name=f"{cfg.data}: the train split",
-                      augment_seed=None if augmentation is None else cfg.seed,
+                      # negatives are drawn from the same per-image seeds
+                      augment_seed=None if augmentation is None and train_set is train_ds
+                      else cfg.seed,
                       # param group 0 is CifarNet's conv1 at its own rate (build_optimizer)
                       lr_group=1, bar_fields={"loss": "loss", "cls": "cls_loss",
                                               "box": "box_loss"})
