@@ -175,7 +175,7 @@ def test_a_run_records_the_negatives_and_resume_checks_them(tiny_data, negatives
     rc = cli_main(["train-expert", "--data", str(tiny_data), "--modality", "rgb", "--arch",
                    "cifarnet", "--recipe", "paper", "--out", str(out), "--iters", "3",
                    "--val-every", "0", "--checkpoint-every", "3", "--no-test-eval",
-                   "--workers", "0", "--quiet", "--negative-images", str(negatives_dir)])
+                   "--workers", "1", "--quiet", "--negative-images", str(negatives_dir)])
     assert rc == 0 and (out / "model.safetensors").is_file()
     saved = json.loads((out / "config.json").read_text())
     neg = scan_negative_images(negatives_dir)
