@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
@@ -28,6 +27,7 @@ from adafuse.data.synth.randomize import (
 )
 from adafuse.data.synth.render import SceneObject, render
 from adafuse.data.synth.world import World
+from synth_fixtures import file_digests
 
 
 def _small(seed: int = 0, **kw) -> SynthConfig:
@@ -35,9 +35,6 @@ def _small(seed: int = 0, **kw) -> SynthConfig:
                                size=(96, 72), **kw)
 
 
-def _digest(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 @pytest.fixture(scope="module")
@@ -86,11 +83,11 @@ def test_same_seed_same_bytes_also_in_parallel_other_seed_other_bytes(randomised
     again = tmp_path / "again"
     generate_dataset(again, _small(domain_randomisation=True), workers=2, progress=False,
                      contact_sheet=False)
-    assert _digest(again) == _digest(randomised)
+    assert file_digests(again) == file_digests(randomised)
     other = tmp_path / "other"
     generate_dataset(other, _small(seed=1, domain_randomisation=True), workers=1,
                      progress=False, contact_sheet=False)
-    a, b = _digest(randomised), _digest(other)
+    a, b = file_digests(randomised), file_digests(other)
     rgb = [k for k in a if k.startswith("rgb/")]
     assert all(a[k] != b[k] for k in rgb)
 

@@ -4,7 +4,6 @@ gives: zero flow on a static scene, flow on a walking person, depth lost in sun 
 
 from __future__ import annotations
 
-import hashlib
 import json
 import re
 from dataclasses import fields
@@ -36,13 +35,11 @@ from adafuse.data.synth.render import render
 from adafuse.data.synth.sensors import DepthSensorModel, measure_depth
 from adafuse.data.synth.sequences import PRESETS
 from adafuse.data.synth.statistics import format_statistics
+from synth_fixtures import file_digests
 
 SMALL = dict(preset="hallway", seed=0, worlds=(2, 2, 2), frames=72, size=(96, 128))
 
 
-def _digest(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 @pytest.fixture(scope="module")
@@ -63,8 +60,9 @@ def test_same_seed_gives_identical_bytes_also_in_parallel(hall_ds, tmp_path):
     generate_dataset(again, SynthConfig.resolve(**SMALL), workers=2, progress=False,
                      contact_sheet=False)
     figures = {"contact_sheet.png", "people.png"}
-    assert {k: v for k, v in _digest(hall_ds).items() if k not in figures} == _digest(again)
-    assert figures <= set(_digest(hall_ds))
+    first = file_digests(hall_ds)
+    assert {k: v for k, v in first.items() if k not in figures} == file_digests(again)
+    assert figures <= set(first)
 
 
 def test_three_portrait_sensors_per_world_one_sequence_each(data):

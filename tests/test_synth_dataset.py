@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
@@ -16,13 +15,7 @@ from adafuse.core.errors import AdafuseError
 from adafuse.data.annotations import load_annotations
 from adafuse.data.synth.dataset import SynthConfig, generate_dataset
 from adafuse.data.synth.frames import CONDITIONS, GroundTruthPolicy
-
-
-def _digest(root: Path) -> dict[str, str]:
-    return {
-        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
-        for p in sorted(root.rglob("*")) if p.is_file()
-    }
+from synth_fixtures import file_digests
 
 
 @pytest.fixture(scope="module")
@@ -35,14 +28,14 @@ def tiny(tmp_path_factory) -> Path:
 def test_same_seed_gives_identical_bytes_also_in_parallel(tiny, tmp_path):
     again = tmp_path / "again"
     generate_dataset(again, SynthConfig.resolve(preset="tiny", seed=0), workers=2, progress=False)
-    assert _digest(tiny) == _digest(again)
+    assert file_digests(tiny) == file_digests(again)
 
 
 def test_different_seed_gives_different_data(tiny, tmp_path):
     other = tmp_path / "other"
     generate_dataset(other, SynthConfig.resolve(preset="tiny", seed=1), workers=1,
                      progress=False, contact_sheet=False)
-    a, b = _digest(tiny), _digest(other)
+    a, b = file_digests(tiny), file_digests(other)
     assert a["annotations.json"] != b["annotations.json"]
     differing = [k for k in b if k.startswith("rgb/") and a[k] != b[k]]
     assert len(differing) == len([k for k in b if k.startswith("rgb/")])
