@@ -16,7 +16,7 @@ MAX_LINES = 650
 # Each layer may import from its own and the lower ranks; data and models (one rank) never
 # import each other. "adafuse" is the package itself (its version), importable from anywhere.
 RANKS = {"adafuse": 0, "core": 0, "ops": 1, "data": 2, "models": 2, "fusion": 3,
-         "detector": 4, "engine": 5, "deploy": 6, "cli": 7}
+         "detector": 4, "engine": 5, "deploy": 6, "cli": 7, "__main__": 8}
 
 
 def _modules() -> dict[str, Path]:
@@ -115,8 +115,9 @@ def test_no_module_over_650_lines(name):
 def test_architecture_page_names_every_module_and_only_modules_that_exist():
     text = DOC.read_text()
     layers = {p.name for p in PACKAGE.iterdir() if p.is_dir()}
-    named = {n for n in re.findall(r"`((?:[a-z_]+/)+[a-z_0-9]+\.py)`", text)
-             if n.split("/")[0] in layers}
+    # Layer modules are named with their folder; the package root's own (`__main__.py`) bare.
+    named = {n for n in re.findall(r"`((?:[a-z_]+/)*[a-z_0-9]+\.py)`", text)
+             if n.split("/")[0] in layers or n.startswith("__")}
     tree = {str(p.relative_to(PACKAGE)) for p in PACKAGE.rglob("*.py")
             if p.name != "__init__.py" or p.parent == PACKAGE / "cli"}
     assert sorted(named - tree) == [], "named in docs/architecture.md but not in the tree"

@@ -8,6 +8,7 @@ versions that were tested, and `make venv` installs with it.
 from __future__ import annotations
 
 import re
+import subprocess
 import sys
 from pathlib import Path
 
@@ -131,3 +132,18 @@ def test_constraints_are_exact_and_cover_and_satisfy_pyproject():
         version = next(iter(pins[name].specifier)).version
         assert req.specifier.contains(version, prereleases=True), (
             f"constraints.txt: {pins[name]} is outside pyproject.toml's {req} ({where})")
+
+
+def test_python_dash_m_adafuse_runs_the_same_command_line():
+    done = subprocess.run(
+        [sys.executable, "-m", "adafuse", "synth", "--help"],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith("usage: adafuse synth")
+    refused = subprocess.run(
+        [sys.executable, "-m", "adafuse", "no-such-command"],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert refused.returncode == 2
+    assert "invalid choice" in refused.stderr
