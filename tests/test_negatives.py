@@ -105,7 +105,7 @@ def test_settings_errors(tiny_data, negatives_dir, tmp_path):
     plain = _cfg(tiny_data, tmp_path / "r")
     assert plain.negative_images is None and plain.negative_fraction is None
     assert _cfg(tiny_data, tmp_path / "r",
-                negative_images=str(negatives_dir)).negative_fraction == 0.25
+                negative_images=str(negatives_dir)).negative_fraction == 0.1
     # A missing folder fails before anything is written.
     with pytest.raises(AdafuseError, match="no such folder"):
         train_expert(_cfg(tiny_data, tmp_path / "r", negative_images=str(tmp_path / "none")))
@@ -184,7 +184,7 @@ def test_a_run_records_the_negatives_and_resume_checks_them(tiny_data, negatives
     assert rc == 0 and (out / "model.safetensors").is_file()
     saved = json.loads((out / "config.json").read_text())
     neg = scan_negative_images(negatives_dir)
-    assert saved["negative_images"] == str(negatives_dir) and saved["negative_fraction"] == 0.25
+    assert saved["negative_images"] == str(negatives_dir) and saved["negative_fraction"] == 0.1
     assert saved["negative_images_sha256"] == neg.digest
     assert saved["negative_images_files"] == [list(p) for p in zip(neg.files, neg.sha256,
                                                                    strict=True)]

@@ -40,9 +40,11 @@ __all__ = ["DEFAULT_NEGATIVE_FRACTION", "IMAGE_SUFFIXES", "NEGATIVE_CONDITION",
 # File suffixes taken as images (those cv2.imread decodes in a stock OpenCV build).
 IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".jpe", ".bmp", ".dib", ".tif", ".tiff",
                             ".webp", ".ppm", ".pgm", ".pbm", ".pnm", ".jp2", ".sr", ".ras"})
-# The fraction of training frames drawn that negatives replace when the folder is given (not
-# measured yet: docs/training.md, "People-free photographs as negatives").
-DEFAULT_NEGATIVE_FRACTION = 0.25
+# The fraction of training frames drawn that negatives replace when the folder is given. 0.1:
+# the largest measured whose simulator test AP stayed within 2 points of the recipe without
+# negatives on average over two training seeds; 0.25 cut more real false positives but cost
+# 2.5-4.6 AP (docs/lab/2026-12-21-dr-negatives.md).
+DEFAULT_NEGATIVE_FRACTION = 0.1
 # The condition label of a negative frame (image ids are negative too: -1 - file index).
 NEGATIVE_CONDITION = "negative"
 # The crop's side as a fraction of the largest crop of the frame's aspect ratio.
