@@ -4,29 +4,20 @@ the stored images, and the check's scoring gives hand-checkable results on a mad
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import json
-import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+from benchmark_scripts import load_benchmark_script
+
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "benchmarks" / "data" / "real_images"
 
 
-def _module():
-    spec = importlib.util.spec_from_file_location("real_images",
-                                                  ROOT / "benchmarks" / "real_images.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up
-    spec.loader.exec_module(mod)
-    return mod
-
-
-ri = _module()
+ri = load_benchmark_script("real_images")
 
 
 def _sha256(path: Path) -> str:
