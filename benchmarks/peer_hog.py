@@ -59,6 +59,9 @@ def main() -> None:
     p.add_argument("--upscale", type=float, default=2.0)
     p.add_argument("--hit-threshold", type=float, default=-0.5)
     p.add_argument("--box", choices=("inner", "window"), default="inner")
+    p.add_argument("--threads", type=int, default=0,
+                   help="OpenCV threads (0: OpenCV's default, every core); 1 for timings "
+                        "taken beside other runs")
     args = p.parse_args()
 
     if not hasattr(cv2, "HOGDescriptor_getDefaultPeopleDetector"):
@@ -68,6 +71,8 @@ def main() -> None:
     images = [im for im in ann["images"] if im["split"] == args.split]
     if not images:
         raise SystemExit(f"{args.data}: no images in split {args.split!r}")
+    if args.threads > 0:
+        cv2.setNumThreads(args.threads)
     hog = cv2.HOGDescriptor()
     hog.setSVMDetector(cv2.HOGDescriptor_getDefaultPeopleDetector())
     results = []

@@ -45,7 +45,6 @@ import argparse
 import hashlib
 import json
 import math
-import os
 import subprocess
 import sys
 import tempfile
@@ -299,9 +298,8 @@ def adafuse_detector(name: str) -> DetectFn:
 
 def hog_detections(images: Sequence[RealImage], python: Path, height: int = MODEL_HEIGHT,
                    threads: int = 1) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-    """`benchmarks/peer_hog.py`, run by ``python`` (OpenCV 4, ``threads`` threads by
-    ``OPENCV_FOR_THREADS_NUM``), on the images resized to ``height`` rows; boxes mapped back
-    to the images' own pixels."""
+    """`benchmarks/peer_hog.py`, run by ``python`` (OpenCV 4, ``threads`` threads), on the
+    images resized to ``height`` rows; boxes mapped back to the images' own pixels."""
     with tempfile.TemporaryDirectory(prefix="real-images-hog-") as tmp:
         root = Path(tmp)
         (root / "rgb").mkdir()
@@ -319,9 +317,8 @@ def hog_detections(images: Sequence[RealImage], python: Path, height: int = MODE
              "categories": [{"id": 1, "name": "person"}]}))
         out = root / "hog.json"
         cmd = [str(python), str(PEER_HOG), "--data", str(root), "--out", str(out),
-               "--split", "all"]
-        env = {**os.environ, "OPENCV_FOR_THREADS_NUM": str(threads)}
-        done = subprocess.run(cmd, capture_output=True, text=True, env=env)
+               "--split", "all", "--threads", str(threads)]
+        done = subprocess.run(cmd, capture_output=True, text=True)
         if done.returncode != 0:
             raise SystemExit(f"{' '.join(cmd)} failed:\n{done.stdout}{done.stderr}")
         results = json.loads(out.read_text())
