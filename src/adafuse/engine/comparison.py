@@ -285,7 +285,8 @@ def format_comparison(comp: Comparison, *, subsets: Sequence[str] | None = None)
         return "n/a" if math.isnan(x) else f"{100 * x:.1f}"
 
     s = comp.settings
-    lines = [f"{len(comp.cells)} cells (dataset x expert run): {', '.join(comp.cells)}",
+    plural = "s" if len(comp.cells) != 1 else ""
+    lines = [f"{len(comp.cells)} cell{plural} (dataset x expert run): {', '.join(comp.cells)}",
              f"AP at IoU {s['iou_threshold']:g}; 95% intervals from {s['boot']} bootstrap "
              f"replicates (cells, then {s['unit']} within a cell; seed {s['seed']})"]
     for name in subsets or list(comp.subsets):
