@@ -24,9 +24,14 @@ from adafuse.engine.robustness_plan import (
     resolve_corruptions,
     sensor_drops,
 )
-from adafuse.engine.robustness_report import mean_over_all_cells, robustness_metrics
+from adafuse.engine.robustness_report import (
+    combine_reports,
+    mean_over_all_cells,
+    robustness_metrics,
+)
 from adafuse.engine.train_expert import build_train_config, train_expert
 from adafuse.engine.train_fusion import build_fusion_config, train_fusion
+from benchmark_scripts import load_benchmark_script
 
 
 def test_metrics_on_hand_numbers():
@@ -55,6 +60,41 @@ def test_the_mean_over_corruptions_and_missing_sensors_together():
     assert mean_over_all_cells(corrupted, {"P": 0.5}) == pytest.approx(0.3)
     assert mean_over_all_cells({"a": {1: float("nan")}}, {"missing_rgb": 0.6}) == \
         pytest.approx(0.6)
+
+
+def _report(metrics_by_method, corruptions=("fog",), frames=10):
+    return {"meta": {"corruptions": list(corruptions), "severities": [1, 3], "frames": frames,
+                     "test_frames": 10},
+            "methods": {m: {"metrics": v} for m, v in metrics_by_method.items()}}
+
+
+def test_combine_reports_over_datasets(tmp_path, capsys):
+    a = _report({"mode-rgbd": {"P": 0.6, "mAll": 0.5}, "late-rgbd": {"P": 0.7, "mAll": 0.3},
+                 "only-here": {"P": 0.1}})
+    b = _report({"mode-rgbd": {"P": 0.8, "mAll": 0.7}, "late-rgbd": {"P": 0.5, "mAll": None}})
+    out = combine_reports({"a": a, "b": b})
+    assert list(out) == ["mode-rgbd", "late-rgbd"]  # in every report only
+    assert out["mode-rgbd"]["mean"]["P"] == pytest.approx(0.7)
+    assert out["mode-rgbd"]["std"]["P"] == pytest.approx(0.1)  # population std of 0.6, 0.8
+    assert out["late-rgbd"]["mean"]["mAll"] == pytest.approx(0.3)  # the undefined one left out
+    assert out["late-rgbd"]["per_report"]["b"]["P"] == 0.5
+    with pytest.raises(AdafuseError, match="b: another grid than a"):
+        combine_reports({"a": a, "b": _report({"mode-rgbd": {"P": 1}}, corruptions=("snow",))})
+    with pytest.raises(AdafuseError, match="c: another grid"):
+        combine_reports({"a": a, "c": _report({"mode-rgbd": {"P": 1}}, frames=4)})
+    with pytest.raises(AdafuseError, match="x: not a robustness.json"):
+        combine_reports({"a": a, "x": {"methods": {}}})
+
+    script = load_benchmark_script("robustness_datasets")
+    for name, report in (("a", a), ("b", b)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "robustness.json").write_text(json.dumps(report))
+    assert script.main([str(tmp_path / "a"), str(tmp_path / "b")]) == 0
+    text = capsys.readouterr().out
+    assert "| mode-rgbd | 70.0 ± 10.0 | 60.0 ± 10.0 |" in text  # P, mAll
+    assert "| late-rgbd | 20.0 | n/a |" in text  # MoDE minus late: 0.5 - 0.3, undefined
+    with pytest.raises(SystemExit, match="no robustness.json"):
+        script.main([str(tmp_path / "a"), str(tmp_path / "missing")])
 
 
 def test_parse_severities():
@@ -187,6 +227,24 @@ def test_run_writes_reports_and_resumes(bench, tmp_path):
     # The command line reuses the same cells.
     assert cli_main(["robustness", "--bench", str(bench), "--out", str(out), "--corruptions",
                      *CORR, "--severities", "1", "--max-images", "1", "--quiet"]) == 0
+
+
+def test_jobs_give_the_same_cells(bench, tmp_path):
+    # Cells evaluated in two worker processes: the same figures as in this process, every
+    # cell written once; a rerun with other --jobs reuses them (jobs is not in the digest).
+    kw = {"bench": bench, "corruptions": ["fog", "missing_depth"], "severities": (1,),
+          "max_images": 2, "progress": False, "log": lambda _m: None}
+    one = run_robustness(out=tmp_path / "one", jobs=1, **kw)
+    two = run_robustness(out=tmp_path / "two", jobs=2, **kw)
+    assert sorted(two.computed) == sorted(one.computed) and len(one.computed) == 3
+    for name in ("clean", "fog@1", "missing_depth"):
+        a, b = (json.loads((tmp_path / d / "cells" / "seed0-cifarnet" / f"{name}.json")
+                           .read_text()) for d in ("one", "two"))
+        assert a["methods"] == b["methods"] and a["digest"] == b["digest"]
+    # (compared as text: a NaN rPC, of a method at P = 0, is not equal to itself)
+    assert json.dumps(one.summary, sort_keys=True) == json.dumps(two.summary, sort_keys=True)
+    again = run_robustness(out=tmp_path / "two", jobs=1, **kw)
+    assert not again.computed and len(again.reused) == 3
 
 
 def test_missing_sensor_is_missing_not_zeros(bench):

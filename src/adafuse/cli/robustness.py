@@ -50,6 +50,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="seed of the corruptions and dropout stretches")
     p.add_argument("--no-switching", action="store_true",
                    help="do not also report each MoDE run's gate used hard")
+    p.add_argument("--jobs", type=positive_int, default=1,
+                   help="cells evaluated at once, each in its own process with a share of the "
+                        "CPU threads (on a CPU, as many as cores finish the grid sooner; "
+                        "the figures do not change) (default: 1)")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     p.add_argument("--list", action="store_true",
                    help="list the corruptions with their parameters per severity and exit")
@@ -96,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
                          severities=severities, max_images=args.max_images,
                          budget_minutes=budget, seed=args.seed, device=args.device,
                          progress=not args.quiet, variants=not args.no_switching,
-                         protocol=protocol_from_args(args))
+                         protocol=protocol_from_args(args), jobs=args.jobs)
     width = max((len(k) for k in res.summary), default=6) + 2
     print("method".ljust(width) + f"{'P':>7s}{'mPC':>7s}{'rPC':>7s}{'mAll':>7s}")
     for label, s in res.summary.items():

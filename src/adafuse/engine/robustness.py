@@ -34,8 +34,10 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import multiprocessing
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -135,6 +137,50 @@ def choose_frames(*, budget_s: float, cells_per_group: Sequence[int],
     return int(max(2, min(available, math.floor(budget_s / per_frame))))
 
 
+def _cell_worker_init(threads: int) -> None:
+    import cv2
+    import torch
+
+    torch.set_num_threads(threads)
+    cv2.setNumThreads(threads)
+
+
+def _cell_job(cell: Cell, group: BenchGroup, settings: dict[str, Any]) -> dict[str, Any]:
+    return _evaluate_cell(cell, group, progress=False, **settings)
+
+
+def _evaluate_cells(todo: Sequence[tuple[BenchGroup, Cell, Path, str]],
+                    settings: dict[str, Any], *, jobs: int, progress: bool,
+                    bar: Any) -> Iterator[tuple[tuple[BenchGroup, Cell, Path, str],
+                                                dict[str, Any]]]:
+    """Each cell of ``todo`` with its result, in this process (``jobs`` 1) or in ``jobs``
+    processes, the CPU threads shared out between them, as they finish."""
+    if jobs <= 1 or len(todo) <= 1:
+        for item in todo:
+            g, cell = item[0], item[1]
+            bar.set_postfix_str(f"{g.key} {cell.key}")
+            yield item, _evaluate_cell(cell, g, progress=progress, **settings)
+        return
+    import torch
+
+    workers = min(jobs, len(todo))
+    threads = max(1, torch.get_num_threads() // workers)
+    # Spawned, not forked: no copy of this process's torch/OpenMP state in the workers.
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx,
+                             initializer=_cell_worker_init, initargs=(threads,)) as pool:
+        futures = {pool.submit(_cell_job, item[1], item[0], settings): item for item in todo}
+        try:
+            for future in as_completed(futures):
+                item = futures[future]
+                bar.set_postfix_str(f"{item[0].key} {item[1].key}")
+                yield item, future.result()
+        except BaseException:
+            # An error or an interrupt: the finished cells are written, the rest dropped.
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+
+
 @dataclass
 class RobustnessResult:
     """What `run_robustness` did: the output files, the cells computed now and reused, the
@@ -162,6 +208,7 @@ def run_robustness(
     progress: bool = True,
     variants: bool = True,
     protocol: CaltechProtocol | None = None,
+    jobs: int = 1,
     log: Callable[[str], None] = print,
 ) -> RobustnessResult:
     """Evaluate every method of ``bench`` (benchmark.json) on the test split clean and under
@@ -178,6 +225,9 @@ def run_robustness(
         variants: also MoDE's gate used hard (``<run>/switching``).
         protocol: every cell matched by the Caltech toolbox's rules
             (`adafuse.engine.caltech`) instead of adafuse's.
+        jobs: cells evaluated at once in separate processes, the CPU threads shared out
+            between them (on 2 cores two single-threaded cells finish sooner than one cell
+            on two threads; the cells' figures do not depend on it).
     """
     started = time.perf_counter()
     bench = Path(bench).resolve()
@@ -236,10 +286,10 @@ def run_robustness(
         log(f"resuming: {len(reused)} finished cells reused, {len(todo)} to compute")
     computed = []
     bar = tqdm(total=len(todo), desc="robustness", unit="cell", disable=not progress)
-    for g, cell, path, digest in todo:
-        bar.set_postfix_str(f"{g.key} {cell.key}")
-        result = _evaluate_cell(cell, g, data=data, max_images=limit, seed=seed, device=device,
-                                progress=progress, variants=variants, protocol=protocol)
+    settings = {"data": data, "max_images": limit, "seed": seed, "device": device,
+                "variants": variants, "protocol": protocol}
+    for (g, cell, path, digest), result in _evaluate_cells(todo, settings, jobs=jobs,
+                                                           progress=progress, bar=bar):
         result["digest"] = digest
         path.parent.mkdir(parents=True, exist_ok=True)
         write_json(path, result)

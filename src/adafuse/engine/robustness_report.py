@@ -13,12 +13,14 @@ from typing import Any
 
 import numpy as np
 
+from adafuse.core.errors import AdafuseError
 from adafuse.core.files import write_json
 from adafuse.data.corruptions import CORRUPTIONS
 from adafuse.engine.metrics import json_ready
 from adafuse.engine.robustness_plan import DROPOUT_FRACTIONS, BenchGroup, Cell
 
-__all__ = ["collect_tables", "robustness_metrics", "summarize_methods", "write_reports"]
+__all__ = ["collect_tables", "combine_reports", "robustness_metrics", "summarize_methods",
+           "write_reports"]
 
 # Method-name variants left out of the tables (they stay in the cell files).
 _HIDDEN_VARIANT = "/boxes="
@@ -43,6 +45,47 @@ def robustness_metrics(clean: float, corrupted: Mapping[str, Mapping[int, float]
     p = float("nan") if clean is None else float(clean)
     rpc = mpc / p if math.isfinite(p) and p > 0 and math.isfinite(mpc) else float("nan")
     return {"P": p, "mPC": mpc, "rPC": rpc}
+
+
+def combine_reports(reports: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Several ``robustness.json`` (name -> report, e.g. one per dataset) in one table.
+
+    Per method label present in every report: ``mean`` and ``std`` (population, NaN left out)
+    of each metric over the reports, and ``per_report`` (name -> metric -> value). The reports
+    must cover the same corruptions, severities and number of test frames per cell, or the
+    means would mix different grids (AdafuseError naming the report that differs)."""
+    if not reports:
+        raise AdafuseError("no robustness report to combine")
+    first_name, first = next(iter(reports.items()))
+
+    def grid(report: Mapping[str, Any]) -> tuple[Any, ...]:
+        meta = report.get("meta", {})
+        frames = "all" if meta.get("frames") == meta.get("test_frames") else meta.get("frames")
+        return (tuple(meta.get("corruptions", ())), tuple(meta.get("severities", ())), frames)
+
+    for name, report in reports.items():
+        if "methods" not in report or "meta" not in report:
+            raise AdafuseError(f"{name}: not a robustness.json (no 'meta' and 'methods')")
+        if grid(report) != grid(first):
+            raise AdafuseError(
+                f"{name}: another grid than {first_name} (corruptions, severities, frames per "
+                f"cell: {grid(report)} against {grid(first)}); combine reports of one grid")
+    labels = [m for m in first["methods"] if all(m in r["methods"] for r in reports.values())]
+    out: dict[str, dict[str, Any]] = {}
+    for label in labels:
+        per = {name: dict(r["methods"][label]["metrics"]) for name, r in reports.items()}
+        keys = list(dict.fromkeys(k for m in per.values() for k in m))
+        values = {k: [m.get(k) for m in per.values()] for k in keys}
+        out[label] = {
+            "mean": {k: _nanmean(v) for k, v in values.items()},
+            "std": {k: _nanstd(v) for k, v in values.items()},
+            "per_report": per}
+    return out
+
+
+def _nanstd(values: Sequence[float]) -> float:
+    finite = [float(v) for v in values if v is not None and math.isfinite(float(v))]
+    return float(np.std(finite)) if finite else float("nan")
 
 
 # --------------------------------------------------------------------------------------------

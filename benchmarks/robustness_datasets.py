@@ -1,0 +1,87 @@
+"""`adafuse robustness` reports of several datasets (or expert runs) in one table.
+
+Reads each folder's ``robustness.json`` and prints, per method, P, mPC, rPC, mAll (the mean
+over corruptions and missing-sensor cells together) and the missing-sensor APs as mean ± std
+over the reports, then mAll and mPC per report, and MoDE's mAll minus every other method's per
+report. The reports must share one grid (corruptions, severities, frames per cell).
+
+    python benchmarks/robustness_datasets.py bench/k3/rob-s0 bench/k3/rob-s1 bench/k3/rob-s2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+from adafuse.core.errors import AdafuseError
+from adafuse.engine.robustness_report import combine_reports
+
+COLUMNS = ("P", "mPC", "rPC", "mAll", "missing_rgb", "missing_depth", "mean_dropout_rgb",
+           "mean_dropout_depth")
+
+
+def pct(x: float | None) -> str:
+    return "n/a" if x is None or not math.isfinite(x) else f"{100 * x:.1f}"
+
+
+def _difference(a: float | None, b: float | None) -> str:
+    return "n/a" if a is None or b is None else pct(a - b)
+
+
+def read_report(folder: Path) -> dict:
+    path = folder / "robustness.json"
+    if not path.is_file():
+        sys.exit(f"{folder}: no robustness.json (an `adafuse robustness --out` folder?)")
+    try:
+        return json.loads(path.read_text())
+    except ValueError as exc:
+        sys.exit(f"{path}: not JSON ({exc})")
+
+
+def tables(combined: dict, names: list[str], reference: str | None) -> list[str]:
+    cols = [c for c in COLUMNS if any(c in m["mean"] for m in combined.values())]
+    lines = [f"over {len(names)} reports (mean ± std):", "",
+             "| method | " + " | ".join(cols) + " |", "|---" * (1 + len(cols)) + "|"]
+    for label, m in combined.items():
+        cells = [pct(m["mean"].get(c)) + ("" if len(names) < 2 or not math.isfinite(
+            m["std"].get(c, math.nan)) else f" ± {pct(m['std'][c])}") for c in cols]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    lines += ["", "per report (mAll / mPC):", "",
+              "| method | " + " | ".join(names) + " |", "|---" * (1 + len(names)) + "|"]
+    for label, m in combined.items():
+        lines.append(f"| {label} | " + " | ".join(
+            f"{pct(m['per_report'][n].get('mAll'))} / {pct(m['per_report'][n].get('mPC'))}"
+            for n in names) + " |")
+    if reference in combined:
+        ref = combined[reference]["per_report"]
+        lines += ["", f"{reference} mAll minus each method's, per report:", "",
+                  "| method | " + " | ".join(names) + " |", "|---" * (1 + len(names)) + "|"]
+        for label, m in combined.items():
+            if label != reference:
+                lines.append(f"| {label} | " + " | ".join(
+                    _difference(ref[n].get("mAll"), m["per_report"][n].get("mAll"))
+                    for n in names) + " |")
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("folders", nargs="+", type=Path, help="adafuse robustness --out folders")
+    parser.add_argument("--reference", default="mode-rgbd",
+                        help="the method whose mAll the others are subtracted from "
+                             "(default: mode-rgbd)")
+    args = parser.parse_args(argv)
+    names = [str(f) for f in args.folders]
+    try:
+        combined = combine_reports({str(f): read_report(f) for f in args.folders})
+    except AdafuseError as exc:
+        sys.exit(f"error: {exc}")
+    print("\n".join(tables(combined, names, args.reference)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
