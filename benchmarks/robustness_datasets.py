@@ -3,7 +3,8 @@
 Reads each folder's ``robustness.json`` and prints, per method, P, mPC, rPC, mAll (the mean
 over corruptions and missing-sensor cells together) and the missing-sensor APs as mean ± std
 over the reports, then mAll and mPC per report, and MoDE's mAll minus every other method's per
-report. The reports must share one grid (corruptions, severities, frames per cell).
+report with their mean. Methods are ranked by mean mAll. The reports must share one grid
+(corruptions, severities, frames per cell).
 
     python benchmarks/robustness_datasets.py bench/k3/rob-s0 bench/k3/rob-s1 bench/k3/rob-s2
 """
@@ -27,10 +28,6 @@ def pct(x: float | None) -> str:
     return "n/a" if x is None or not math.isfinite(x) else f"{100 * x:.1f}"
 
 
-def _difference(a: float | None, b: float | None) -> str:
-    return "n/a" if a is None or b is None else pct(a - b)
-
-
 def read_report(folder: Path) -> dict:
     path = folder / "robustness.json"
     if not path.is_file():
@@ -41,7 +38,13 @@ def read_report(folder: Path) -> dict:
         sys.exit(f"{path}: not JSON ({exc})")
 
 
+def _rank(m: dict) -> float:
+    value = m["mean"].get("mAll")
+    return -value if value is not None and math.isfinite(value) else math.inf
+
+
 def tables(combined: dict, names: list[str], reference: str | None) -> list[str]:
+    combined = dict(sorted(combined.items(), key=lambda item: _rank(item[1])))
     cols = [c for c in COLUMNS if any(c in m["mean"] for m in combined.values())]
     lines = [f"over {len(names)} reports (mean ± std):", "",
              "| method | " + " | ".join(cols) + " |", "|---" * (1 + len(cols)) + "|"]
@@ -57,13 +60,17 @@ def tables(combined: dict, names: list[str], reference: str | None) -> list[str]
             for n in names) + " |")
     if reference in combined:
         ref = combined[reference]["per_report"]
-        lines += ["", f"{reference} mAll minus each method's, per report:", "",
-                  "| method | " + " | ".join(names) + " |", "|---" * (1 + len(names)) + "|"]
+        lines += ["", f"{reference} mAll minus each method's, per report and their mean:", "",
+                  "| method | " + " | ".join(names) + " | mean |",
+                  "|---" * (2 + len(names)) + "|"]
         for label, m in combined.items():
             if label != reference:
-                lines.append(f"| {label} | " + " | ".join(
-                    _difference(ref[n].get("mAll"), m["per_report"][n].get("mAll"))
-                    for n in names) + " |")
+                gaps = [None if ref[n].get("mAll") is None or m["per_report"][n].get("mAll")
+                         is None else ref[n]["mAll"] - m["per_report"][n]["mAll"] for n in names]
+                known = [g for g in gaps if g is not None]
+                mean = sum(known) / len(known) if len(known) == len(gaps) else None
+                lines.append(f"| {label} | " + " | ".join(pct(g) for g in gaps)
+                             + f" | {pct(mean)} |")
     return lines
 
 

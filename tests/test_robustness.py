@@ -92,7 +92,8 @@ def test_combine_reports_over_datasets(tmp_path, capsys):
     assert script.main([str(tmp_path / "a"), str(tmp_path / "b")]) == 0
     text = capsys.readouterr().out
     assert "| mode-rgbd | 70.0 ± 10.0 | 60.0 ± 10.0 |" in text  # P, mAll
-    assert "| late-rgbd | 20.0 | n/a |" in text  # MoDE minus late: 0.5 - 0.3, undefined
+    assert "| late-rgbd | 20.0 | n/a | n/a |" in text  # MoDE minus late: 0.5 - 0.3, undefined
+    assert text.index("| mode-rgbd | 70.0") < text.index("| late-rgbd | 60.0")  # by mAll
     with pytest.raises(SystemExit, match="no robustness.json"):
         script.main([str(tmp_path / "a"), str(tmp_path / "missing")])
 
