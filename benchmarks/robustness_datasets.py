@@ -3,8 +3,9 @@
 Reads each folder's ``robustness.json`` and prints, per method, P, mPC, rPC, mAll (the mean
 over corruptions and missing-sensor cells together) and the missing-sensor APs as mean ± std
 over the reports, then mAll and mPC per report, and MoDE's mAll minus every other method's per
-report with their mean. Methods are ranked by mean mAll. The reports must share one grid
-(corruptions, severities, frames per cell).
+report with their mean. Methods are ranked by mean mAll. ``--per-corruption`` adds AP per
+corruption (the mean over its severities and the reports) and MoDE's mean gate weights. The
+reports must share one grid (corruptions, severities, frames per cell).
 
     python benchmarks/robustness_datasets.py bench/k3/rob-s0 bench/k3/rob-s1 bench/k3/rob-s2
 """
@@ -74,19 +75,62 @@ def tables(combined: dict, names: list[str], reference: str | None) -> list[str]
     return lines
 
 
+def corruption_table(reports: dict[str, dict], labels: list[str],
+                     reference: str | None) -> list[str]:
+    """AP per corruption (the mean over its severities, then over the reports) per method, and
+    the reference method's mean gate weight on each sensor where the reports hold one."""
+    first = next(iter(reports.values()))
+    rows = ["clean", *first["meta"]["corruptions"]]
+    severities = first["meta"]["severities"]
+
+    def cells(row: str) -> list[str]:
+        if row == "clean" or row.startswith("missing_"):
+            return [row]
+        return [f"{row}@{s}" for s in severities]
+
+    def mean_over(values: list[float | None]) -> float | None:
+        return None if not values or any(v is None for v in values) else sum(values) / len(values)
+
+    def ap(label: str, row: str) -> float | None:
+        return mean_over([mean_over([r["methods"][label]["ap"].get(c) for c in cells(row)])
+                          for r in reports.values()])
+
+    sensors = list(first["methods"].get(reference, {}).get("mean_weights", {}).get("clean", {}))
+    lines = ["", "AP per corruption (mean over its severities and the reports"
+             + (f"; {reference}'s mean gate weight per sensor" if sensors else "") + "):", "",
+             "| corruption | " + " | ".join(labels + [f"w_{s}" for s in sensors]) + " |",
+             "|---" * (1 + len(labels) + len(sensors)) + "|"]
+    for row in rows:
+        weights = [mean_over([mean_over([r["methods"][reference]["mean_weights"].get(c, {})
+                                         .get(s) for c in cells(row)])
+                              for r in reports.values()]) for s in sensors]
+        lines.append(f"| {row} | " + " | ".join(pct(ap(label, row)) for label in labels)
+                     + "".join(f" | {'n/a' if w is None else f'{w:.2f}'}" for w in weights)
+                     + " |")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("folders", nargs="+", type=Path, help="adafuse robustness --out folders")
     parser.add_argument("--reference", default="mode-rgbd",
                         help="the method whose mAll the others are subtracted from "
                              "(default: mode-rgbd)")
+    parser.add_argument("--per-corruption", action="store_true",
+                        help="also a table of AP per corruption (mean over severities and "
+                             "reports) with the reference method's gate weights")
     args = parser.parse_args(argv)
     names = [str(f) for f in args.folders]
     try:
-        combined = combine_reports({str(f): read_report(f) for f in args.folders})
+        reports = {str(f): read_report(f) for f in args.folders}
+        combined = combine_reports(reports)
     except AdafuseError as exc:
         sys.exit(f"error: {exc}")
-    print("\n".join(tables(combined, names, args.reference)))
+    lines = tables(combined, names, args.reference)
+    if args.per_corruption:
+        ranked = [label for label, _ in sorted(combined.items(), key=lambda i: _rank(i[1]))]
+        lines += corruption_table(reports, ranked, args.reference)
+    print("\n".join(lines))
     return 0
 
 

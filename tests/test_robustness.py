@@ -98,6 +98,34 @@ def test_combine_reports_over_datasets(tmp_path, capsys):
         script.main([str(tmp_path / "a"), str(tmp_path / "missing")])
 
 
+def test_robustness_datasets_per_corruption(tmp_path, capsys):
+    def report(mode_fog3, weight_fog3, mode_offset):
+        ap = {"clean": 0.6, "fog@1": 0.5, "fog@3": mode_fog3, "missing_rgb": 0.4}
+        mode = {"metrics": {"mAll": 0.5 + mode_offset},
+                "ap": {k: v + mode_offset for k, v in ap.items()},
+                "mean_weights": {"clean": {"depth": 0.4, "rgb": 0.6},
+                                 "fog@1": {"depth": 0.5, "rgb": 0.5},
+                                 "fog@3": {"depth": weight_fog3, "rgb": 1 - weight_fog3}}}
+        late = {"metrics": {"mAll": 0.3},
+                "ap": {"clean": 0.7, "fog@1": 0.6, "fog@3": 0.2, "missing_rgb": 0.0}}
+        out = _report({}, corruptions=("fog", "missing_rgb"))
+        out["methods"] = {"late-rgbd": late, "mode-rgbd": mode}
+        return out
+
+    for name, r in (("a", report(0.3, 0.7, 0.0)), ("b", report(0.3, 0.9, 0.2))):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "robustness.json").write_text(json.dumps(r))
+    script = load_benchmark_script("robustness_datasets")
+    assert script.main([str(tmp_path / "a"), str(tmp_path / "b"), "--per-corruption"]) == 0
+    text = capsys.readouterr().out
+    assert "| corruption | mode-rgbd | late-rgbd | w_depth | w_rgb |" in text  # ranked by mAll
+    # MoDE's fog: (0.5 + 0.3) / 2 on a, (0.7 + 0.5) / 2 on b;
+    # its depth weight (0.5 + 0.7) / 2 and (0.5 + 0.9) / 2
+    assert "| fog | 50.0 | 40.0 | 0.65 | 0.35 |" in text
+    assert "| clean | 70.0 | 70.0 | 0.40 | 0.60 |" in text
+    assert "| missing_rgb | 50.0 | 0.0 | n/a | n/a |" in text  # no gate weights where one is left
+
+
 def test_parse_severities():
     assert parse_severities("1-5") == (1, 2, 3, 4, 5)
     assert parse_severities("5,1,3") == (1, 3, 5)
