@@ -45,7 +45,7 @@ def _rank(m: dict) -> float:
 
 
 def tables(combined: dict, names: list[str], reference: str | None) -> list[str]:
-    combined = dict(sorted(combined.items(), key=lambda item: _rank(item[1])))
+    """The combined tables, methods in the order of ``combined``."""
     cols = [c for c in COLUMNS if any(c in m["mean"] for m in combined.values())]
     lines = [f"over {len(names)} reports (mean ± std):", "",
              "| method | " + " | ".join(cols) + " |", "|---" * (1 + len(cols)) + "|"]
@@ -123,13 +123,12 @@ def main(argv: list[str] | None = None) -> int:
     names = [str(f) for f in args.folders]
     try:
         reports = {str(f): read_report(f) for f in args.folders}
-        combined = combine_reports(reports)
+        combined = dict(sorted(combine_reports(reports).items(), key=lambda i: _rank(i[1])))
     except AdafuseError as exc:
         sys.exit(f"error: {exc}")
     lines = tables(combined, names, args.reference)
     if args.per_corruption:
-        ranked = [label for label, _ in sorted(combined.items(), key=lambda i: _rank(i[1]))]
-        lines += corruption_table(reports, ranked, args.reference)
+        lines += corruption_table(reports, list(combined), args.reference)
     print("\n".join(lines))
     return 0
 
