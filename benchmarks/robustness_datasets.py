@@ -19,7 +19,7 @@ import sys
 from pathlib import Path
 
 from adafuse.core.errors import AdafuseError
-from adafuse.engine.robustness_report import combine_reports
+from adafuse.engine.robustness_report import combine_reports, rank_by_mall
 
 COLUMNS = ("P", "mPC", "rPC", "mAll", "missing_rgb", "missing_depth", "mean_dropout_rgb",
            "mean_dropout_depth")
@@ -37,11 +37,6 @@ def read_report(folder: Path) -> dict:
         return json.loads(path.read_text())
     except ValueError as exc:
         sys.exit(f"{path}: not JSON ({exc})")
-
-
-def _rank(m: dict) -> float:
-    value = m["mean"].get("mAll")
-    return -value if value is not None and math.isfinite(value) else math.inf
 
 
 def tables(combined: dict, names: list[str], reference: str | None) -> list[str]:
@@ -123,7 +118,9 @@ def main(argv: list[str] | None = None) -> int:
     names = [str(f) for f in args.folders]
     try:
         reports = {str(f): read_report(f) for f in args.folders}
-        combined = dict(sorted(combine_reports(reports).items(), key=lambda i: _rank(i[1])))
+        combined = combine_reports(reports)
+        combined = {label: combined[label]
+                    for label in rank_by_mall({k: m["mean"] for k, m in combined.items()})}
     except AdafuseError as exc:
         sys.exit(f"error: {exc}")
     lines = tables(combined, names, args.reference)

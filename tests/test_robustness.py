@@ -27,6 +27,7 @@ from adafuse.engine.robustness_plan import (
 from adafuse.engine.robustness_report import (
     combine_reports,
     mean_over_all_cells,
+    rank_by_mall,
     robustness_metrics,
 )
 from adafuse.engine.train_expert import build_train_config, train_expert
@@ -60,6 +61,12 @@ def test_the_mean_over_corruptions_and_missing_sensors_together():
     assert mean_over_all_cells(corrupted, {"P": 0.5}) == pytest.approx(0.3)
     assert mean_over_all_cells({"a": {1: float("nan")}}, {"missing_rgb": 0.6}) == \
         pytest.approx(0.6)
+
+
+def test_rank_by_mall():
+    metrics = {"late": {"mAll": 0.48}, "none": {"P": 0.7}, "mode": {"mAll": 0.53},
+               "nan": {"mAll": float("nan")}, "rgb": {"mAll": 0.33}}
+    assert rank_by_mall(metrics) == ["mode", "late", "rgb", "none", "nan"]
 
 
 def _report(metrics_by_method, corruptions=("fog",), frames=10):
@@ -224,6 +231,10 @@ def test_run_writes_reports_and_resumes(bench, tmp_path):
     assert list(res.summary) == methods
     md = (out / "robustness.md").read_text()
     assert "| method | P | mPC | rPC |" in md and "1 of 4 frames per cell" in md
+    summary_rows = md.split("## Summary")[1].split("## AP per")[0].splitlines()[4:-1]
+    assert len(summary_rows) == len(methods)
+    assert [r.split(" | ")[0][2:] for r in summary_rows] == rank_by_mall(
+        {k: s["metrics"] for k, s in res.summary.items()})
     for name in (*methods, "### fog", "### holes_edges", "### dropout_depth"):
         assert name in md
     report = json.loads((out / "robustness.json").read_text())

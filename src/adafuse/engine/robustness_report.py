@@ -19,8 +19,8 @@ from adafuse.data.corruptions import CORRUPTIONS
 from adafuse.engine.metrics import json_ready
 from adafuse.engine.robustness_plan import DROPOUT_FRACTIONS, BenchGroup, Cell
 
-__all__ = ["collect_tables", "combine_reports", "robustness_metrics", "summarize_methods",
-           "write_reports"]
+__all__ = ["collect_tables", "combine_reports", "rank_by_mall", "robustness_metrics",
+           "summarize_methods", "write_reports"]
 
 # Method-name variants left out of the tables (they stay in the cell files).
 _HIDDEN_VARIANT = "/boxes="
@@ -81,6 +81,15 @@ def combine_reports(reports: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[
             "std": {k: _nanstd(v) for k, v in values.items()},
             "per_report": per}
     return out
+
+
+def rank_by_mall(metrics: Mapping[str, Mapping[str, float]]) -> list[str]:
+    """The labels of ``metrics`` (label -> metric -> value), highest mAll first; labels
+    without a finite mAll last, in their given order."""
+    def key(label: str) -> float:
+        value = metrics[label].get("mAll")
+        return -value if value is not None and math.isfinite(value) else math.inf
+    return sorted(metrics, key=key)
 
 
 def _nanstd(values: Sequence[float]) -> float:
@@ -250,8 +259,8 @@ def _markdown(meta: Mapping[str, Any], cells: Mapping[str, Cell],
         "recomputed from the corrupted RGB. Missing-sensor columns (not in mPC): `missing_x` "
         "= sensor x absent on every frame, `dropout_x` = mean over severities of x absent on "
         "random stretches. mAll = the mean over the corruptions (each over its severities) and "
-        "the missing-sensor columns together, each weighing the same. With several seeds: mean "
-        "(± std over seeds).", "",
+        "the missing-sensor columns together, each weighing the same. Methods ranked by mAll. "
+        "With several seeds: mean (± std over seeds).", "",
     ]
     if not summary:
         return "\n".join([*lines, "(no methods)", ""])
@@ -262,6 +271,9 @@ def _markdown(meta: Mapping[str, Any], cells: Mapping[str, Cell],
     lines += ["## Summary", "", "| method | " + " | ".join(c.replace("mean_", "")
                                                            for c in cols) + " |",
               "|---|" + "---:|" * len(cols)]
+    # Ranked: the order a user reads the summary in is the answer to "which is most robust".
+    summary = {label: summary[label]
+               for label in rank_by_mall({k: s["metrics"] for k, s in summary.items()})}
     for label, s in summary.items():
         row = []
         for c in cols:
