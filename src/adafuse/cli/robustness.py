@@ -81,6 +81,7 @@ def run(args: argparse.Namespace) -> int:
     from adafuse.core.errors import AdafuseError
     from adafuse.engine.robustness import QUICK_BUDGET_MINUTES, QUICK_SEVERITIES, run_robustness
     from adafuse.engine.robustness_plan import parse_severities
+    from adafuse.engine.robustness_report import rank_by_mall
 
     if args.list:
         return _list()
@@ -103,13 +104,13 @@ def run(args: argparse.Namespace) -> int:
                          protocol=protocol_from_args(args), jobs=args.jobs)
     width = max((len(k) for k in res.summary), default=6) + 2
     print("method".ljust(width) + f"{'P':>7s}{'mPC':>7s}{'rPC':>7s}{'mAll':>7s}")
-    for label, s in res.summary.items():
-        m = s["metrics"]
+    for label in rank_by_mall({k: s["metrics"] for k, s in res.summary.items()}):
+        m = res.summary[label]["metrics"]
         print(label.ljust(width) + "".join(
             f"{'n/a' if v is None or v != v else f'{100 * v:.1f}':>7s}"
             for v in (m.get("P"), m.get("mPC"), m.get("rPC"), m.get("mAll"))))
     frames = (f"all {res.test_frames}" if res.max_images is None
               else f"{res.max_images} of {res.test_frames}")
-    print(f"({frames} test frames per cell; {len(res.computed)} cells computed, "
+    print(f"(ranked by mAll; {frames} test frames per cell; {len(res.computed)} cells computed, "
           f"{len(res.reused)} reused; see {res.out / 'robustness.md'})")
     return 0
