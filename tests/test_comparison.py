@@ -126,9 +126,10 @@ METHODS = {"expert:rgb": lambda i: i % 2 == 0, "expert:depth": lambda i: i % 4 !
            "mode-rgbd": lambda i: True}
 
 
-def write_bench(root, name, frames=8):
+def write_bench(root, name, frames=8, methods=METHODS):
     """A dataset of ``frames`` frames (2 sequences, conditions day/night) with one person
-    each, and a benchmark folder whose one group's methods find the frames METHODS says."""
+    each, and a benchmark folder whose one group's methods find the frames ``methods``
+    says."""
     data = root / f"{name}-data"
     data.mkdir()
     images = [{"id": i + 1, "file_name": f"{i}.png", "width": 200, "height": 100,
@@ -150,7 +151,7 @@ def write_bench(root, name, frames=8):
                     # boxes in the evaluated (half-size) image
                     "detections": ([[5.0, 5.0, 15.0, 30.0, 0.9 - 0.01 * i]] if finds(i)
                                    else [])}
-                   for i, im in enumerate(images)] for m, finds in METHODS.items()}
+                   for i, im in enumerate(images)] for m, finds in methods.items()}
     (bench / "eval" / "seed0-cifarnet-bn-align.frames.json").write_text(json.dumps(records))
     return bench
 
@@ -183,6 +184,17 @@ def test_compare_two_benchmark_folders(tmp_path, capsys):
     # Never over an earlier report unasked.
     assert cli_main(["compare", str(first), "--boot", "10", "--out", str(out)]) == 2
     assert "comparison.md: exists; pass --overwrite" in capsys.readouterr().err
+
+
+def test_a_method_missing_from_a_cell_is_left_out_and_said(tmp_path, capsys):
+    first = write_bench(tmp_path, "d0", methods={**METHODS, "late-rgbd": lambda i: i < 4})
+    second = write_bench(tmp_path, "d1")
+    assert cli_main(["compare", str(first), str(second), "--boot", "20", "--no-conditions",
+                     "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "Left out, not in every cell: RGB-D late fusion (1 of 2)" in text
+    assert "| RGB-D late fusion |" not in text
+    assert "| RGB-D MoDE | 100.0 |" in text
 
 
 def test_compare_names_a_folder_that_is_not_a_benchmark(tmp_path, capsys):

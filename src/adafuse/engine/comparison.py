@@ -121,12 +121,15 @@ class Comparison:
     methods: list[str]
     subsets: dict[str, tuple[list[MethodSummary], list[Difference]]]
     settings: dict[str, Any] = field(default_factory=dict)
+    # method -> how many cells have it, for methods that some cells lack (not compared)
+    left_out: dict[str, int] = field(default_factory=dict)
 
     def as_json(self) -> dict[str, Any]:
         def num(x: float) -> float | None:
             return None if math.isnan(x) else float(x)
 
         return {"cells": self.cells, "methods": self.methods, "settings": self.settings,
+                "left_out": self.left_out,
                 "subsets": {
                     name: {"methods": [{**vars(s), "mean": num(s.mean), "std": num(s.std),
                                         "low": num(s.low), "high": num(s.high)} for s in sums],
@@ -273,9 +276,13 @@ def compare_benchmarks(benches: Sequence[str | Path], *, iou_threshold: float = 
         subsets[name] = compare_cells(matches, units=units, boot=boot, seed=seed,
                                       progress=progress)
     methods = [s.method for s in subsets["all"][0]]
+    # Said in the report: a method silently missing from a table reads as one never run.
+    present = [m for c in cells for m in c.images]
+    left_out = {m: present.count(m) for m in dict.fromkeys(present) if m not in methods}
     return Comparison(cells=[c.name for c in cells], methods=methods, subsets=subsets,
                       settings={"iou_threshold": iou_threshold, "boot": boot, "seed": seed,
-                                "unit": unit, "arch": arch, "level": 0.95})
+                                "unit": unit, "arch": arch, "level": 0.95},
+                      left_out=left_out)
 
 
 def format_comparison(comp: Comparison, *, subsets: Sequence[str] | None = None) -> str:
@@ -289,6 +296,9 @@ def format_comparison(comp: Comparison, *, subsets: Sequence[str] | None = None)
     lines = [f"{len(comp.cells)} cell{plural} (dataset x expert run): {', '.join(comp.cells)}",
              f"AP at IoU {s['iou_threshold']:g}; 95% intervals from {s['boot']} bootstrap "
              f"replicates (cells, then {s['unit']} within a cell; seed {s['seed']})"]
+    if comp.left_out:
+        lines.append("Left out, not in every cell: " + ", ".join(
+            f"{m} ({n} of {len(comp.cells)})" for m, n in comp.left_out.items()))
     for name in subsets or list(comp.subsets):
         sums, diffs = comp.subsets[name]
         lines += ["", f"### {name}", "", "| method | mean AP | std over cells | 95% interval |",
