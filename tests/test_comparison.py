@@ -109,6 +109,31 @@ def test_sequences_as_the_resampling_unit():
     assert by_seq.low == 0.0 and by_seq.mean == 0.5
 
 
+def test_the_nested_draw_resamples_datasets_before_their_runs():
+    # Two datasets of three identical runs each: B misses 1 of 10 people on the first, 3 on
+    # the second (differences 0.1 and 0.3). One unit per cell, so only cells are drawn.
+    cells = {f"d{d}/r{r}": cell([True] * 10, [i >= k for i in range(10)])
+             for d, k in ((0, 1), (1, 3)) for r in range(3)}
+    units = {c: np.zeros(10, int) for c in cells}
+    datasets = {c: c.split("/")[0] for c in cells}
+    _, (nested,) = compare_cells(cells, units=units, clusters=datasets, boot=2000, seed=0)
+    _, (flat,) = compare_cells(cells, units=units, boot=2000, seed=0)
+    assert nested.mean == flat.mean == pytest.approx(0.2)
+    # Nested, a replicate's mean is 0.1, 0.2 or 0.3 (both datasets' draws 0 or 1 of each):
+    # a quarter of the replicates at each end, so the interval is the two datasets' values.
+    assert (nested.low, nested.high) == (pytest.approx(0.1), pytest.approx(0.3))
+    # Flat, all six cells from one dataset has probability 2 / 64 < 5%: a narrower interval.
+    assert nested.low < flat.low and flat.high < nested.high
+    # One dataset: the nested draw is the flat one, replicate for replicate.
+    first = {c: cells[c] for c in list(cells)[:3]}
+    one = compare_cells(first, clusters={c: "d0" for c in first}, boot=50, seed=3)
+    assert one == compare_cells(first, boot=50, seed=3)
+    from adafuse.core.errors import AdafuseError
+
+    with pytest.raises(AdafuseError, match="no dataset given for the cells d1/r0"):
+        compare_cells(cells, clusters={c: "d0" for c in first}, boot=2)
+
+
 def test_methods_must_share_frames_and_cells_must_exist():
     from adafuse.core.errors import AdafuseError
 
@@ -195,6 +220,16 @@ def test_a_method_missing_from_a_cell_is_left_out_and_said(tmp_path, capsys):
     assert "Left out, not in every cell: RGB-D late fusion (1 of 2)" in text
     assert "| RGB-D late fusion |" not in text
     assert "| RGB-D MoDE | 100.0 |" in text
+
+
+def test_compare_nested_says_it_draws_datasets_first(tmp_path, capsys):
+    first, second = write_bench(tmp_path, "d0"), write_bench(tmp_path, "d1")
+    out = tmp_path / "cmp"
+    assert cli_main(["compare", str(first), str(second), "--boot", "30", "--nested",
+                     "--no-conditions", "--quiet", "--out", str(out)]) == 0
+    assert "replicates (datasets, then cells within a dataset, then frames within a cell;" \
+        in capsys.readouterr().out
+    assert json.loads((out / "comparison.json").read_text())["settings"]["nested"] is True
 
 
 def test_compare_names_a_folder_that_is_not_a_benchmark(tmp_path, capsys):

@@ -6,7 +6,9 @@ benchmark's --seeds K gives K expert runs with their fusions): every group is a 
 method's figure is its mean AP over the cells with the standard deviation over them, and every
 pair of methods gets the mean of its paired AP differences with a 95% interval from a
 bootstrap over cells and, within each, over test frames (or whole sequences with
---by-sequence). A difference whose interval excludes 0 is resolved. Over all test frames and
+--by-sequence). A difference whose interval excludes 0 is resolved. The expert runs of one
+dataset share its worlds: --nested draws the datasets first, then the runs within each, for
+an interval that says how another dataset would fall. Over all test frames and
 per condition label; --out writes comparison.md and comparison.json (docs/evaluation.md,
 "Comparing methods").
 """
@@ -30,6 +32,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--by-sequence", action="store_true",
                    help="resample whole test sequences within a cell instead of frames "
                    "(frames of one sequence are not independent; wider intervals)")
+    p.add_argument("--nested", action="store_true",
+                   help="draw the benchmark folders (datasets) with replacement, then the "
+                   "expert runs within each, then the frames: wider intervals when datasets "
+                   "differ more than expert runs do (default: every run an independent cell)")
     p.add_argument("--arch", default=None,
                    help="only the groups of this architecture (default: every group)")
     p.add_argument("--no-conditions", action="store_true",
@@ -58,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
                               seed=args.seed,
                               unit="sequences" if args.by_sequence else "frames",
                               arch=args.arch, by_condition=not args.no_conditions,
-                              progress=not args.quiet)
+                              nested=args.nested, progress=not args.quiet)
     text = format_comparison(comp)
     print(text)
     if out:

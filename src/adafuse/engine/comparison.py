@@ -14,6 +14,12 @@ differences of the means; a difference is *resolved* when that interval excludes
 
 With one cell the cells are not resampled, and the interval says only how the test frames
 could have fallen, not how another expert run or dataset would.
+
+Cells of one dataset are not independent: its expert runs share the dataset's worlds, so the
+flat draw above understates how another dataset would fall when datasets differ more than
+runs do. With ``clusters`` (cell -> its dataset) the bootstrap is nested: each replicate draws
+the datasets with replacement, then inside each drawn dataset its cells with replacement, then
+the frames; with one dataset that is the flat draw.
 """
 
 from __future__ import annotations
@@ -145,7 +151,8 @@ def _groups(units: np.ndarray) -> list[np.ndarray]:
 
 
 def compare_cells(cells: Mapping[str, Mapping[str, CellMatch]], *,
-                  units: Mapping[str, np.ndarray] | None = None, boot: int = 2000,
+                  units: Mapping[str, np.ndarray] | None = None,
+                  clusters: Mapping[str, str] | None = None, boot: int = 2000,
                   seed: int = 0, level: float = 0.95, progress: bool = False,
                   ) -> tuple[list[MethodSummary], list[Difference]]:
     """Summaries and every pairwise difference of the methods that every cell has.
@@ -154,6 +161,8 @@ def compare_cells(cells: Mapping[str, Mapping[str, CellMatch]], *,
         cells: cell name -> method -> `CellMatch` (the methods of one cell on the same frames).
         units: cell name -> (I,) the resampling unit of each frame (e.g. its sequence); None:
             each frame its own.
+        clusters: cell name -> its dataset, for the nested draw (datasets, then cells within
+            a drawn dataset); None: the cells are drawn as one flat set.
         boot: bootstrap replicates; seed: their generator's seed.
     """
     names = list(cells)
@@ -170,11 +179,13 @@ def compare_cells(cells: Mapping[str, Mapping[str, CellMatch]], *,
     rng = np.random.default_rng(seed)
     groups = {c: _groups(np.asarray(units[c]) if units is not None
                          else np.arange(len(cells[c][methods[0]].num_gt))) for c in names}
+    if clusters is not None and (missing := [c for c in names if c not in clusters]):
+        raise AdafuseError(f"no dataset given for the cells {', '.join(missing)}")
+    by_dataset = _groups(np.array([clusters[c] if clusters is not None else "" for c in names]))
     reps = np.empty((boot, len(methods)))
     for b in tqdm(range(boot), desc="bootstrap", disable=not progress, leave=False):
-        chosen = rng.integers(len(names), size=len(names)) if len(names) > 1 else [0]
         aps = []
-        for ci in chosen:
+        for ci in _draw_cells(rng, by_dataset):
             c = names[int(ci)]
             g = groups[c]
             w = np.zeros(len(cells[c][methods[0]].num_gt))
@@ -201,9 +212,22 @@ def compare_cells(cells: Mapping[str, Mapping[str, CellMatch]], *,
     return summaries, diffs
 
 
+def _draw_cells(rng: np.random.Generator, by_dataset: list[np.ndarray]) -> list[int]:
+    """One replicate's cells (indices, with repeats): the datasets drawn with replacement,
+    then each drawn dataset's cells with replacement; a single cell is kept as it is."""
+    if len(by_dataset) == 1 and len(by_dataset[0]) == 1:
+        return [int(by_dataset[0][0])]
+    datasets = (rng.integers(len(by_dataset), size=len(by_dataset)) if len(by_dataset) > 1
+                else [0])
+    return [int(c) for d in datasets
+            for c in by_dataset[int(d)][rng.integers(len(by_dataset[int(d)]),
+                                                     size=len(by_dataset[int(d)]))]]
+
+
 @dataclass
 class _Cell:
     name: str
+    dataset: str  # the benchmark folder it came from
     images: dict[str, list[ImageResult]]  # method -> frames
     sequences: np.ndarray  # (I,) each frame's sequence
 
@@ -235,7 +259,7 @@ def load_cells(benches: Sequence[str | Path], *, arch: str | None = None) -> lis
             images = {labels.get(m, m): frames_as_images(frames[m], ann, scale)
                       for m in methods}
             first = frames[methods[0]] if methods else []
-            out.append(_Cell(name=name, images=images, sequences=np.array(
+            out.append(_Cell(name=name, dataset=str(bench), images=images, sequences=np.array(
                 [str(f.get("sequence", i)) for i, f in enumerate(first)])))
     if not out:
         raise AdafuseError("no benchmark group to compare" + (f" for --arch {arch}" if arch
@@ -256,9 +280,10 @@ def _subsets(cells: Sequence[_Cell]) -> Iterator[tuple[str, dict[str, np.ndarray
 def compare_benchmarks(benches: Sequence[str | Path], *, iou_threshold: float = 0.6,
                        boot: int = 2000, seed: int = 0, unit: str = "frames",
                        arch: str | None = None, by_condition: bool = True,
-                       progress: bool = True) -> Comparison:
+                       nested: bool = False, progress: bool = True) -> Comparison:
     """`compare_cells` on every group of the benchmark folders ``benches`` (one per dataset),
-    over all test frames and, with ``by_condition``, per condition label."""
+    over all test frames and, with ``by_condition``, per condition label; ``nested``: the
+    bootstrap draws the folders, then the groups within each."""
     if unit not in RESAMPLE_UNITS:
         raise AdafuseError(f"resample unit must be one of {', '.join(RESAMPLE_UNITS)}")
     cells = load_cells(benches, arch=arch)
@@ -273,15 +298,17 @@ def compare_benchmarks(benches: Sequence[str | Path], *, iou_threshold: float = 
                    for c in cells if masks[c.name].any()}
         units = ({c.name: c.sequences[masks[c.name]] for c in cells if masks[c.name].any()}
                  if unit == "sequences" else None)
-        subsets[name] = compare_cells(matches, units=units, boot=boot, seed=seed,
-                                      progress=progress)
+        clusters = {c.name: c.dataset for c in cells} if nested else None
+        subsets[name] = compare_cells(matches, units=units, clusters=clusters, boot=boot,
+                                      seed=seed, progress=progress)
     methods = [s.method for s in subsets["all"][0]]
     # Said in the report: a method silently missing from a table reads as one never run.
     present = [m for c in cells for m in c.images]
     left_out = {m: present.count(m) for m in dict.fromkeys(present) if m not in methods}
     return Comparison(cells=[c.name for c in cells], methods=methods, subsets=subsets,
                       settings={"iou_threshold": iou_threshold, "boot": boot, "seed": seed,
-                                "unit": unit, "arch": arch, "level": 0.95},
+                                "unit": unit, "arch": arch, "level": 0.95,
+                                "nested": nested},
                       left_out=left_out)
 
 
@@ -292,10 +319,12 @@ def format_comparison(comp: Comparison, *, subsets: Sequence[str] | None = None)
         return "n/a" if math.isnan(x) else f"{100 * x:.1f}"
 
     s = comp.settings
+    drawn = ("datasets, then cells within a dataset, then " if s.get("nested")
+             else "cells, then ")
     plural = "s" if len(comp.cells) != 1 else ""
     lines = [f"{len(comp.cells)} cell{plural} (dataset x expert run): {', '.join(comp.cells)}",
              f"AP at IoU {s['iou_threshold']:g}; 95% intervals from {s['boot']} bootstrap "
-             f"replicates (cells, then {s['unit']} within a cell; seed {s['seed']})"]
+             f"replicates ({drawn}{s['unit']} within a cell; seed {s['seed']})"]
     if comp.left_out:
         lines.append("Left out, not in every cell: " + ", ".join(
             f"{m} ({n} of {len(comp.cells)})" for m, n in comp.left_out.items()))
