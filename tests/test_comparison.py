@@ -195,8 +195,12 @@ def test_compare_two_benchmark_folders(tmp_path, capsys):
     assert "| D expert | 75.0 | 0.0 |" in text
     assert "| RGB-D MoDE | 100.0 | 0.0 | 100.0 .. 100.0 |" in text
     assert "| RGB expert - RGB-D MoDE | -50.0 |" in text
+    assert "| cell | RGB expert | D expert | RGB-D MoDE |" in text
+    assert "| d1/seed0-cifarnet-bn-align | 50.0 | 75.0 | 100.0 |" in text
     report = json.loads((out / "comparison.json").read_text())
     assert set(report["subsets"]) == {"all", "day", "night"}
+    assert report["per_cell"]["d0/seed0-cifarnet-bn-align"] == {
+        "RGB expert": 0.5, "D expert": 0.75, "RGB-D MoDE": 1.0}
     # Night frames are the even ones, which both experts find; of the odd (day) frames the
     # rgb expert finds none, the depth expert 1 and 5 of 1, 3, 5, 7.
     night = {m["method"]: m["mean"] for m in report["subsets"]["night"]["methods"]}

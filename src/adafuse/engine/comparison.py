@@ -129,6 +129,8 @@ class Comparison:
     settings: dict[str, Any] = field(default_factory=dict)
     # method -> how many cells have it, for methods that some cells lack (not compared)
     left_out: dict[str, int] = field(default_factory=dict)
+    # cell -> method -> AP over all its test frames: where the spread over cells comes from
+    per_cell: dict[str, dict[str, float]] = field(default_factory=dict)
 
     def as_json(self) -> dict[str, Any]:
         def num(x: float) -> float | None:
@@ -136,6 +138,8 @@ class Comparison:
 
         return {"cells": self.cells, "methods": self.methods, "settings": self.settings,
                 "left_out": self.left_out,
+                "per_cell": {c: {m: num(ap) for m, ap in aps.items()}
+                             for c, aps in self.per_cell.items()},
                 "subsets": {
                     name: {"methods": [{**vars(s), "mean": num(s.mean), "std": num(s.std),
                                         "low": num(s.low), "high": num(s.high)} for s in sums],
@@ -288,6 +292,7 @@ def compare_benchmarks(benches: Sequence[str | Path], *, iou_threshold: float = 
         raise AdafuseError(f"resample unit must be one of {', '.join(RESAMPLE_UNITS)}")
     cells = load_cells(benches, arch=arch)
     subsets: dict[str, tuple[list[MethodSummary], list[Difference]]] = {}
+    per_cell: dict[str, dict[str, float]] = {}
     for name, masks in _subsets(cells):
         if name != "all" and not by_condition:
             break
@@ -296,6 +301,9 @@ def compare_benchmarks(benches: Sequence[str | Path], *, iou_threshold: float = 
                                             iou_threshold)
                             for m, ims in c.images.items()}
                    for c in cells if masks[c.name].any()}
+        if name == "all":
+            per_cell = {c: {m: match.ap() for m, match in ms.items()}
+                        for c, ms in matches.items()}
         units = ({c.name: c.sequences[masks[c.name]] for c in cells if masks[c.name].any()}
                  if unit == "sequences" else None)
         clusters = {c.name: c.dataset for c in cells} if nested else None
@@ -309,7 +317,8 @@ def compare_benchmarks(benches: Sequence[str | Path], *, iou_threshold: float = 
                       settings={"iou_threshold": iou_threshold, "boot": boot, "seed": seed,
                                 "unit": unit, "arch": arch, "level": 0.95,
                                 "nested": nested},
-                      left_out=left_out)
+                      left_out=left_out,
+                      per_cell={c: {m: aps[m] for m in methods} for c, aps in per_cell.items()})
 
 
 def format_comparison(comp: Comparison, *, subsets: Sequence[str] | None = None) -> str:
@@ -337,4 +346,10 @@ def format_comparison(comp: Comparison, *, subsets: Sequence[str] | None = None)
         lines += ["", "| difference | mean | 95% interval | resolved |", "|---|---|---|---|"]
         lines += [f"| {d.first} - {d.second} | {pct(d.mean)} | {pct(d.low)} .. {pct(d.high)} "
                   f"| {'yes' if d.resolved else 'no'} |" for d in diffs]
+        if name == "all" and len(comp.per_cell) > 1:
+            lines += ["", "Each cell's AP over all its test frames:", "",
+                      "| cell | " + " | ".join(comp.methods) + " |",
+                      "|---|" + "---|" * len(comp.methods)]
+            lines += [f"| {c} | " + " | ".join(pct(aps[m]) for m in comp.methods) + " |"
+                      for c, aps in comp.per_cell.items()]
     return "\n".join(lines)
