@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from adafuse.cli import main as cli_main
-from adafuse.engine.comparison import CellMatch, compare_cells
+from adafuse.core.errors import AdafuseError
+from adafuse.engine.comparison import CellMatch, Comparison, Difference, compare_cells, minus_each
 from adafuse.engine.matching import ImageResult
 from adafuse.engine.metrics import average_precision
 
@@ -240,3 +241,42 @@ def test_compare_names_a_folder_that_is_not_a_benchmark(tmp_path, capsys):
     assert cli_main(["compare", str(tmp_path)]) == 2
     assert f"{tmp_path / 'benchmark.json'}: no such benchmark description file" in \
         capsys.readouterr().err
+
+
+def test_minus_each_turns_the_pairs_where_the_reference_is_second():
+    diffs = [Difference("A", "B", 0.10, 0.05, 0.15), Difference("A", "C", -0.02, -0.06, 0.01),
+             Difference("B", "C", 0.03, -0.01, 0.07)]
+    comp = Comparison(cells=["c"], methods=["A", "B", "C"], subsets={"all": ([], diffs)})
+    row = minus_each(comp, "B")["all"]
+    # B - A is the stored A - B negated, its interval mirrored: -0.15 .. -0.05, resolved.
+    assert (row["A"].first, row["A"].second) == ("B", "A")
+    assert (row["A"].mean, row["A"].low, row["A"].high) == (-0.10, -0.15, -0.05)
+    assert row["A"].resolved
+    assert row["C"] is diffs[2] and not row["C"].resolved
+    assert set(minus_each(comp, "A")["all"]) == {"B", "C"}
+    with pytest.raises(AdafuseError, match="'D' is not compared here; the methods are: A, B, C"):
+        minus_each(comp, "D")
+
+
+def test_the_report_ends_with_mode_minus_each_method(tmp_path, capsys):
+    first, second = write_bench(tmp_path, "d0"), write_bench(tmp_path, "d1")
+    assert cli_main(["compare", str(first), str(second), "--boot", "50", "--quiet"]) == 0
+    text = capsys.readouterr().out
+    table = text[text.index("### RGB-D MoDE minus each method"):]
+    assert "| frames | RGB expert | D expert |" in table
+    # MoDE 100 against RGB 50 and depth 75 over all frames; at night every method finds every
+    # frame: 0 with an interval of 0 .. 0, not resolved, so not bold.
+    assert table.count("| all | **+50.0** (") == 1 and "| **+25.0** (" in table
+    assert "| night | +0.0 (+0.0 .. +0.0) | +0.0 (+0.0 .. +0.0) |" in table
+    assert cli_main(["compare", str(first), "--boot", "50", "--quiet", "--no-conditions",
+                     "--reference", "D expert"]) == 0
+    text = capsys.readouterr().out
+    assert "### D expert minus each method" in text
+    assert "| frames | RGB expert | RGB-D MoDE |" in text
+
+
+def test_an_unknown_reference_is_named_before_the_bootstrap(tmp_path, capsys):
+    bench = write_bench(tmp_path, "d0")
+    assert cli_main(["compare", str(bench), "--reference", "RGB-D late fusion"]) == 2
+    assert "reference method 'RGB-D late fusion' is not in every cell; the methods are: " \
+        "RGB expert, D expert, RGB-D MoDE" in capsys.readouterr().err

@@ -38,6 +38,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "differ more than expert runs do (default: every run an independent cell)")
     p.add_argument("--arch", default=None,
                    help="only the groups of this architecture (default: every group)")
+    p.add_argument("--reference", default=None, metavar="METHOD",
+                   help="end the report with METHOD minus each other method, a row per "
+                   "subset, e.g. 'RGB-D late fusion' (default: the first MoDE compared)")
     p.add_argument("--no-conditions", action="store_true",
                    help="all test frames only, not also each condition label")
     p.add_argument("--out", default=None, metavar="DIR",
@@ -51,7 +54,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from adafuse.core.errors import AdafuseError
     from adafuse.core.files import atomic_write_text, write_json
-    from adafuse.engine.comparison import compare_benchmarks, format_comparison
+    from adafuse.engine.comparison import compare_benchmarks, default_reference, format_comparison
 
     if args.iou > 1:
         raise AdafuseError(f"--iou must be in (0, 1], got {args.iou}")
@@ -64,8 +67,9 @@ def run(args: argparse.Namespace) -> int:
                               seed=args.seed,
                               unit="sequences" if args.by_sequence else "frames",
                               arch=args.arch, by_condition=not args.no_conditions,
-                              nested=args.nested, progress=not args.quiet)
-    text = format_comparison(comp)
+                              nested=args.nested, reference=args.reference,
+                              progress=not args.quiet)
+    text = format_comparison(comp, reference=args.reference or default_reference(comp.methods))
     print(text)
     if out:
         atomic_write_text(out / "comparison.md", f"`{args.command_line}`\n\n{text}\n")

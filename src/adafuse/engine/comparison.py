@@ -41,7 +41,8 @@ from adafuse.engine.bench_report import frames_as_images, method_keys
 from adafuse.engine.matching import FALSE_POSITIVE, TRUE_POSITIVE, ImageResult, match_detections
 
 __all__ = ["RESAMPLE_UNITS", "CellMatch", "Comparison", "Difference", "MethodSummary",
-           "compare_benchmarks", "compare_cells", "format_comparison", "load_cells"]
+           "compare_benchmarks", "compare_cells", "default_reference", "format_comparison",
+           "load_cells", "minus_each"]
 
 RESAMPLE_UNITS = ("frames", "sequences")
 
@@ -284,13 +285,19 @@ def _subsets(cells: Sequence[_Cell]) -> Iterator[tuple[str, dict[str, np.ndarray
 def compare_benchmarks(benches: Sequence[str | Path], *, iou_threshold: float = 0.6,
                        boot: int = 2000, seed: int = 0, unit: str = "frames",
                        arch: str | None = None, by_condition: bool = True,
-                       nested: bool = False, progress: bool = True) -> Comparison:
+                       nested: bool = False, reference: str | None = None,
+                       progress: bool = True) -> Comparison:
     """`compare_cells` on every group of the benchmark folders ``benches`` (one per dataset),
     over all test frames and, with ``by_condition``, per condition label; ``nested``: the
-    bootstrap draws the folders, then the groups within each."""
+    bootstrap draws the folders, then the groups within each. ``reference``, a method the
+    report will measure the others against, is checked before the bootstrap starts."""
     if unit not in RESAMPLE_UNITS:
         raise AdafuseError(f"resample unit must be one of {', '.join(RESAMPLE_UNITS)}")
     cells = load_cells(benches, arch=arch)
+    if reference is not None and any(reference not in c.images for c in cells):
+        everywhere = [m for m in cells[0].images if all(m in c.images for c in cells)]
+        raise AdafuseError(f"reference method {reference!r} is not in every cell; the "
+                           f"methods are: {', '.join(everywhere)}")
     subsets: dict[str, tuple[list[MethodSummary], list[Difference]]] = {}
     per_cell: dict[str, dict[str, float]] = {}
     for name, masks in _subsets(cells):
@@ -321,9 +328,57 @@ def compare_benchmarks(benches: Sequence[str | Path], *, iou_threshold: float = 
                       per_cell={c: {m: aps[m] for m in methods} for c, aps in per_cell.items()})
 
 
-def format_comparison(comp: Comparison, *, subsets: Sequence[str] | None = None) -> str:
+def default_reference(methods: Sequence[str]) -> str | None:
+    """The method the others are measured against when none is named: the first MoDE."""
+    return next((m for m in methods if m.endswith("MoDE")), None)
+
+
+def minus_each(comp: Comparison, reference: str) -> dict[str, dict[str, Difference]]:
+    """Per subset, ``reference`` minus each other method: the pair's difference as stored,
+    or turned round (mean and interval negated) where ``reference`` is its second method."""
+    if reference not in comp.methods:
+        raise AdafuseError(f"reference method {reference!r} is not compared here; the "
+                           f"methods are: {', '.join(comp.methods)}")
+    rows: dict[str, dict[str, Difference]] = {}
+    for name, (_, diffs) in comp.subsets.items():
+        row = {}
+        for d in diffs:
+            if d.first == reference:
+                row[d.second] = d
+            elif d.second == reference:
+                row[d.first] = Difference(reference, d.first, -d.mean, -d.high, -d.low)
+        rows[name] = row
+    return rows
+
+
+def _reference_table(comp: Comparison, reference: str, subsets: Sequence[str]) -> list[str]:
+    def signed(x: float) -> str:
+        # + 0.0 turns -0.0 (a negated zero, or a tiny negative rounded) into +0.0
+        return "n/a" if math.isnan(x) else f"{round(100 * x, 1) + 0.0:+.1f}"
+
+    others = [m for m in comp.methods if m != reference]
+    rows = minus_each(comp, reference)
+    lines = ["", f"### {reference} minus each method", "",
+             "Each pair's mean with its 95% interval, in bold where the interval excludes 0:",
+             "", "| frames | " + " | ".join(others) + " |", "|---|" + "---|" * len(others)]
+    for name in subsets:
+        cells = []
+        for m in others:
+            d = rows[name].get(m)
+            if d is None:
+                cells.append("n/a")
+                continue
+            mean = f"**{signed(d.mean)}**" if d.resolved else signed(d.mean)
+            cells.append(f"{mean} ({signed(d.low)} .. {signed(d.high)})")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def format_comparison(comp: Comparison, *, subsets: Sequence[str] | None = None,
+                      reference: str | None = None) -> str:
     """Markdown: per subset, the methods' mean AP ± std over the cells with the 95% interval,
-    then every pairwise difference with its interval and whether it is resolved."""
+    then every pairwise difference with its interval and whether it is resolved; with
+    ``reference``, last a table of that method minus each other one, a row per subset."""
     def pct(x: float) -> str:
         return "n/a" if math.isnan(x) else f"{100 * x:.1f}"
 
@@ -337,7 +392,8 @@ def format_comparison(comp: Comparison, *, subsets: Sequence[str] | None = None)
     if comp.left_out:
         lines.append("Left out, not in every cell: " + ", ".join(
             f"{m} ({n} of {len(comp.cells)})" for m, n in comp.left_out.items()))
-    for name in subsets or list(comp.subsets):
+    subsets = list(subsets or comp.subsets)
+    for name in subsets:
         sums, diffs = comp.subsets[name]
         lines += ["", f"### {name}", "", "| method | mean AP | std over cells | 95% interval |",
                   "|---|---|---|---|"]
@@ -352,4 +408,6 @@ def format_comparison(comp: Comparison, *, subsets: Sequence[str] | None = None)
                       "|---|" + "---|" * len(comp.methods)]
             lines += [f"| {c} | " + " | ".join(pct(aps[m]) for m in comp.methods) + " |"
                       for c, aps in comp.per_cell.items()]
+    if reference is not None and len(comp.methods) > 1:
+        lines += _reference_table(comp, reference, subsets)
     return "\n".join(lines)
