@@ -75,6 +75,30 @@ def test_plan_without_augmentation_turns_every_part_off(tmp_path):
             assert (training_augmentation(cfg) is None) is (not augment)
 
 
+def test_plan_gives_the_flow_method_to_the_flow_experts_only(tmp_path):
+    from adafuse.engine.train_expert import build_train_config
+
+    def methods(flow_method):
+        jobs = plan_jobs(BenchmarkConfig(data=str(tmp_path), out=str(tmp_path / "b"),
+                                         modalities=("rgb", "depth", "flow"),
+                                         flow_method=flow_method))[0]
+        return {j.name.split("/")[-1]: build_train_config(**j.settings).flow_method
+                for j in jobs if j.kind == "expert"}
+
+    assert methods("farneback") == {"rgb": "auto", "depth": "auto", "flow": "farneback",
+                                    "channel-rgbd": "auto", "channel-rgbdof": "farneback"}
+    # The RGB and depth experts plan the same settings either way, so one benchmark's can be
+    # given to another that tries a different flow method.
+    dis = plan_jobs(BenchmarkConfig(data=str(tmp_path), out=str(tmp_path / "b"),
+                                    flow_method="dis"))[0]
+    farneback = plan_jobs(BenchmarkConfig(data=str(tmp_path), out=str(tmp_path / "b"),
+                                          flow_method="farneback"))[0]
+    same = {j.name for j in dis} & {j.name for j in farneback}
+    assert {j.name: j.settings for j in dis if j.name.endswith(("/rgb", "/depth"))} == {
+        j.name: j.settings for j in farneback if j.name.endswith(("/rgb", "/depth"))}
+    assert len(same) == len(dis)
+
+
 def test_plan_rejects_a_stacked_or_unknown_modality(tmp_path):
     for bad in (("rgb+depth", "flow"), ("rgb", "sonar"), ("rgb", "rgb")):
         with pytest.raises(AdafuseError, match="modalities"):

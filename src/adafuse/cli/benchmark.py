@@ -39,6 +39,7 @@ def given_expert(text: str) -> tuple[str, str]:
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
+    from adafuse.data.flow import FLOW_METHODS
     from adafuse.engine.train_expert import ARCH_SOLVER_DEFAULTS
 
     p = add_command(sub, "benchmark", __doc__)
@@ -79,6 +80,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-augment", action="store_true",
                    help="train the experts without flips and colour jitter (the release's "
                    "setting; train-expert --no-augment)")
+    p.add_argument("--flow-method", default="auto", choices=list(FLOW_METHODS),
+                   help="optical flow of the flow experts (train-expert --flow-method; auto: "
+                   "Brox where OpenCV has CUDA, else DIS)")
     p.add_argument("--expert", type=given_expert, action="append", default=[],
                    metavar="MODALITY=RUN_DIR",
                    help="use this finished train-expert run as the MODALITY expert instead "
@@ -109,7 +113,8 @@ def run(args: argparse.Namespace) -> int:
         fusion_lr=args.fusion_lr, fusion_optimizer=args.fusion_optimizer,
         expert_cache=args.expert_cache,
         scale=args.scale, jobs=args.jobs, channel_fusion=not args.no_channel_fusion,
-        augment=not args.no_augment, max_test_images=args.max_test_images or None,
+        augment=not args.no_augment, flow_method=args.flow_method,
+        max_test_images=args.max_test_images or None,
         given_experts=tuple(args.expert), device=args.device,
         protocol=None if protocol is None else protocol_record(protocol),
         progress=not args.quiet)

@@ -101,6 +101,8 @@ class BenchmarkConfig:
     jobs: int = 2
     channel_fusion: bool = True
     augment: bool = True  # the experts' training augmentation (train-expert's defaults)
+    # train-expert --flow-method of the experts that read optical flow (others ignore flow)
+    flow_method: str = "auto"
     val_images: int = 40  # frames of each run's final validation (its log's val_ap)
     max_test_images: int | None = None
     # (modality, run folder) pairs: experts trained elsewhere (e.g. the shipped models, or
@@ -223,11 +225,15 @@ def plan_jobs(cfg: BenchmarkConfig) -> tuple[list[Job], list[dict[str, Any]]]:
                     group.append(given[modality])
                     return given[modality]
                 name = f"{base}/{tag}"
+                # Only flow experts carry the flow method, so that an RGB or depth expert
+                # stays reusable (the same settings) whichever method the flow one uses.
+                flow = ({"flow_method": cfg.flow_method} if "flow" in modality.split("+")
+                        else {})
                 jobs.append(Job(name=name, kind="expert", iters=cfg.expert_iters, settings={
                     **common, "modality": modality, "arch": arch, "seed": seed,
                     "recipe": cfg.recipe, "out": str(root / "runs" / name),
                     "iters": cfg.expert_iters, "lr": cfg.expert_lr, "scale": cfg.scale,
-                    **no_augment}))
+                    **flow, **no_augment}))
                 group.append(f"runs/{name}")
                 return name
 
