@@ -44,7 +44,7 @@ from adafuse.core.errors import AdafuseError
 from adafuse.data.annotations import condition_order, load_dataset_index
 from adafuse.data.multimodal import MultiModalDataset, collate_multimodal
 from adafuse.detector import FusedDetector
-from adafuse.engine.experts_io import load_expert_run, shared_proposals
+from adafuse.engine.experts_io import flow_settings_for, load_expert_run, shared_proposals
 from adafuse.engine.fused_eval import detect_all
 from adafuse.engine.metrics import evaluate_by_condition
 from adafuse.engine.stages import build_region_sampler
@@ -52,7 +52,6 @@ from adafuse.engine.train_fusion import (
     build_fused_detector,
     build_fusion_config,
     build_fusion_optimizer,
-    flow_settings_for,
 )
 from adafuse.fusion import Fusion, FusionRule, gate_weights, mixture_nll, person_log_odds
 from adafuse.ops import sample_regions

@@ -15,7 +15,7 @@ from torchvision.ops import roi_pool
 
 from adafuse import Detector as LazyDetector
 from adafuse.core.errors import AdafuseError
-from adafuse.data.flow import FlowSettings
+from adafuse.data.flow import FlowSettings, resolve_flow_method
 from adafuse.data.loader import DetectionDataset
 from adafuse.data.modalities import get_modality
 from adafuse.data.multimodal import MultiModalDataset
@@ -617,3 +617,20 @@ def test_runs_reship_without_their_paths(tiny_data, tmp_path):
     save_weights(weights, state, json.loads((runs["rgb"] / "config.json").read_text()))
     with pytest.raises(AdafuseError, match="expert weights changed since this fusion"):
         load_model(runs["mode"])
+
+
+def test_a_flow_model_keeps_its_flow_method_through_save_and_load(tmp_path):
+    """A manifest records the resolved method; one that says ``auto`` was written before
+    that, when auto meant DIS on a CPU, and must not follow auto to another method today."""
+    model = random_model(("rgb", "flow"), method="mode", seed=2)
+    model.flow = FlowSettings(method="auto")
+    folder = save_model(model, tmp_path / "auto")
+    assert load_model(folder).flow.method == resolve_flow_method("auto")
+    manifest = json.loads((folder / "model.json").read_text())
+    manifest["flow"]["method"] = "auto"
+    (folder / "model.json").write_text(json.dumps(manifest))
+    assert load_model(folder).flow.method == "dis"
+    model.flow = FlowSettings(method="dis")
+    assert load_model(save_model(model, tmp_path / "dis")).flow.method == "dis"
+    model = random_model(("rgb", "depth"), method="mode", seed=2)  # no flow: left as it is
+    assert load_model(save_model(model, tmp_path / "rgbd")).flow.method == "auto"

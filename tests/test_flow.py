@@ -46,7 +46,7 @@ def test_encoding_is_documented_uv_magnitude():
 
 
 def test_auto_and_brox_resolution():
-    assert resolve_flow_method("auto") == ("brox" if brox_available() else "dis")
+    assert resolve_flow_method("auto") == ("brox" if brox_available() else "farneback")
     if not brox_available():
         with pytest.raises(AdafuseError, match="CUDA"):
             resolve_flow_method("brox")
@@ -106,3 +106,34 @@ def test_cache_key_follows_the_input_files(tiny_data, tmp_path):
                            flow=FlowSettings(method="dis"))
     ds2.encoded(1)
     assert ds2.flow_cache.computed == 1
+
+
+def _run_folder(tmp_path, name, **saved):
+    folder = tmp_path / name
+    folder.mkdir()
+    (folder / "config.json").write_text(json.dumps(saved))
+    return folder
+
+
+def test_a_run_is_read_back_with_the_flow_it_was_trained_on(tmp_path):
+    """`auto` follows the installation; a trained run must keep the method it resolved to."""
+    from adafuse.engine.experts_io import ExpertRun, _trained_flow_method, flow_settings_for
+    from adafuse.engine.train_expert import build_train_config
+
+    recorded = _run_folder(tmp_path, "recorded", flow_method="auto",
+                           flow_method_resolved="dis")
+    assert _trained_flow_method(recorded, "auto") == "dis"
+    # Written before the record existed: auto then meant DIS on a CPU.
+    assert _trained_flow_method(_run_folder(tmp_path, "old", flow_method="auto"), "auto") == "dis"
+    assert _trained_flow_method(_run_folder(tmp_path, "named"), "farneback") == "farneback"
+
+    def run(modality, method):
+        cfg = build_train_config(data=str(tmp_path), out=str(tmp_path / modality),
+                                 modality=modality)
+        return ExpertRun(run_dir=tmp_path / modality, config=cfg, model=None,
+                         weights_sha256="", flow_method=method)
+
+    assert flow_settings_for([run("rgb", "farneback"), run("flow", "dis")]).method == "dis"
+    assert flow_settings_for([run("rgb", "dis"), run("depth", "dis")]).method == "auto"
+    with pytest.raises(AdafuseError, match="different optical flow"):
+        flow_settings_for([run("flow", "dis"), run("rgb+depth+flow", "farneback")])

@@ -82,7 +82,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "setting; train-expert --no-augment)")
     p.add_argument("--flow-method", default="auto", choices=list(FLOW_METHODS),
                    help="optical flow of the flow experts (train-expert --flow-method; auto: "
-                   "Brox where OpenCV has CUDA, else DIS)")
+                   "Brox where OpenCV has CUDA, else Farneback)")
     p.add_argument("--expert", type=given_expert, action="append", default=[],
                    metavar="MODALITY=RUN_DIR",
                    help="use this finished train-expert run as the MODALITY expert instead "

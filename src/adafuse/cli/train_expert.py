@@ -109,7 +109,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="resize factor for all images (e.g. 0.5 for faster CPU training)")
     p.add_argument("--flow-method", default="auto", choices=list(FLOW_METHODS),
                    help="optical flow for --modality flow (auto: Brox with OpenCV CUDA, else "
-                   "DIS)")
+                   "Farneback)")
     add_run_options(p)
     p.set_defaults(func=run)
 

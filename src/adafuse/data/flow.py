@@ -7,9 +7,12 @@ at the dataset's resolution. Methods:
 * ``brox``: OpenCV's Brox et al. implementation (the paper's choice); it exists only in
   OpenCV's CUDA module, so it is available only where ``cv2.cuda_BroxOpticalFlow`` exists and
   a CUDA device is present.
-* ``dis``: DIS (dense inverse search, preset MEDIUM) on the CPU, the default.
-* ``farneback``: Farneback's polynomial expansion on the CPU.
-* ``auto``: ``brox`` where available, else ``dis``.
+* ``farneback``: Farneback's polynomial expansion on the CPU, the default there.
+* ``dis``: DIS (dense inverse search, preset MEDIUM) on the CPU; three times faster than
+  Farneback, but on the hallway and default presets its flow tells walking people from the
+  background far worse (``benchmarks/flow_quality.py``; docs/lab/2026-12-24-flow-method.md).
+* ``auto``: ``brox`` where available, else ``farneback``. A trained run records the method
+  ``auto`` resolved to, and is always used with that one.
 
 Encoding (documented in docs/dataset.md, "Modality inputs"): flow ``(u, v)`` in pixels of the
 image is divided by ``max_flow = max_flow_fraction * image width`` and clipped to [-1, 1];
@@ -78,11 +81,11 @@ def resolve_flow_method(method: str) -> str:
             f"unknown --flow-method {method!r}; choose one of {', '.join(FLOW_METHODS)}"
         )
     if method == "auto":
-        return "brox" if brox_available() else "dis"
+        return "brox" if brox_available() else "farneback"
     if method == "brox" and not brox_available():
         raise AdafuseError(
             "--flow-method brox needs OpenCV's CUDA module (cv2.cuda_BroxOpticalFlow) and a CUDA "
-            "device, which this installation lacks; use dis or farneback"
+            "device, which this installation lacks; use farneback or dis"
         )
     return method
 

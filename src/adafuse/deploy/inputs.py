@@ -156,7 +156,7 @@ class FrameEncoder:
     Args:
         modalities: the model's modalities (``rgb``, ``depth``, ``flow``, ``rgb+depth``).
         scale: resize factor of the model (1.0: the experts see the frame's own size).
-        flow: optical-flow settings (``auto`` resolves to DIS on the CPU).
+        flow: optical-flow settings (``auto`` resolves to Farneback on the CPU).
         color_order: ``"rgb"`` or ``"bgr"`` for RGB frames.
         depth_unit: ``"mm"`` or ``"m"`` for depth frames.
         on_bad_sensor: ``"raise"`` (AdafuseError for a malformed sensor array) or

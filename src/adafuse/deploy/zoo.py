@@ -289,6 +289,10 @@ def _load_shipped(folder: Path) -> ShippedModel:
         expert = build_expert(arch, in_channels=channels)
         _load_module_weights(expert, file, entry.get("sha256"), f"{arch} {mod} expert")
         experts.append(expert.eval())
+    if flow.method == "auto" and any(get_modality(mod).needs_flow for mod in modalities):
+        # Saved before manifests recorded the resolved method, when auto meant DIS on a CPU;
+        # the model's flow must be made as it was in training, not as auto resolves today.
+        flow = FlowSettings(method="dis", max_flow_fraction=flow.max_flow_fraction)
     head = None
     if method is not None:
         c, p, _ = experts[0].feature_shape
@@ -323,7 +327,12 @@ def _expert_proposals(cfg: Any) -> ProposalSettings:
 
 def _load_run(folder: Path) -> ShippedModel:
     # Imported here: run folders need the training engine's config readers, shipped models not.
-    from adafuse.engine.experts_io import load_expert_run, load_fusion_head, read_run_config
+    from adafuse.engine.experts_io import (
+        flow_settings_for,
+        load_expert_run,
+        load_fusion_head,
+        read_run_config,
+    )
 
     kind, cfg = read_run_config(folder)
     source = {"run": str(folder.resolve())}
@@ -333,8 +342,7 @@ def _load_run(folder: Path) -> ShippedModel:
         experts = [r.model.eval() for r in runs]
         head = load_fusion_head(folder, cfg, runs)
         first = runs[0].config
-        flow_runs = [r for r in runs if get_modality(r.modality).needs_flow]
-        flow = FlowSettings(method=flow_runs[0].config.flow_method if flow_runs else "auto")
+        flow = flow_settings_for(runs)
         source["experts"] = [str(r.run_dir.resolve()) for r in runs]
         return ShippedModel(name=folder.name, arch=first.arch,
                             modalities=tuple(r.modality for r in runs), experts=experts,
@@ -349,7 +357,7 @@ def _load_run(folder: Path) -> ShippedModel:
                         modalities=(run.modality,), experts=[run.model.eval()],
                         method=None, fusion_head=None, scale=run.config.scale,
                         proposals=_expert_proposals(run.config),
-                        flow=FlowSettings(method=run.config.flow_method),
+                        flow=FlowSettings(method=run.flow_method),
                         info={"source": source, "training": {"config": cfg}}, source=folder)
 
 
@@ -479,7 +487,11 @@ def save_model(model: ShippedModel, folder: str | os.PathLike[str], *,
         "description": description or _default_description(model),
         "arch": model.arch, "method": model.method, "box_source": model.box_source,
         "scale": model.scale, "proposals": model.proposals.to_dict(),
-        "flow": asdict(model.flow), "experts": experts, "fusion_head": None,
+        # Resolved, so that the model is read back with the flow it uses now, whatever auto
+        # resolves to where it is read.
+        "flow": asdict(model.flow.resolved() if any(get_modality(m).needs_flow
+                                                    for m in model.modalities) else model.flow),
+        "experts": experts, "fusion_head": None,
     }
     if model.fusion_head is not None:
         data = _weights_bytes(model.fusion_head, f"{model.method} fusion head")

@@ -26,6 +26,7 @@ from adafuse.detector import FusedDetector
 from adafuse.engine.caltech import CaltechProtocol, describe_protocol, protocol_record
 from adafuse.engine.experts_io import (
     ExpertRun,
+    flow_settings_for,
     load_expert_run,
     load_fusion_head,
     read_run_config,
@@ -35,7 +36,6 @@ from adafuse.engine.fused_eval import detect_all
 from adafuse.engine.metrics import evaluate_by_condition, evaluate_by_size
 from adafuse.engine.train_fusion import (
     build_fused_detector,
-    flow_settings_for,
     frames_report,
     mean_weights_by_condition,
 )

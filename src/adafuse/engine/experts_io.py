@@ -12,6 +12,8 @@ from typing import Any
 from torch import nn
 
 from adafuse.core.errors import AdafuseError
+from adafuse.core.files import read_json
+from adafuse.data.flow import FlowSettings
 from adafuse.data.modalities import get_modality
 from adafuse.detector import build_fusion_head
 from adafuse.engine.checkpoint import load_weights
@@ -19,20 +21,26 @@ from adafuse.engine.train_expert import TrainExpertConfig, build_proposals, conf
 from adafuse.models import FastRCNNExpert, build_expert
 from adafuse.ops import SlidingWindowProposals
 
-__all__ = ["ExpertRun", "check_compatible", "load_expert_run", "load_fusion_head",
-           "read_run_config", "shared_proposals"]
+__all__ = ["ExpertRun", "check_compatible", "flow_settings_for", "load_expert_run",
+           "load_fusion_head", "read_run_config", "shared_proposals"]
 
 WEIGHTS_NAME = "model.safetensors"
 
 
 @dataclass
 class ExpertRun:
-    """A trained expert: its run folder, resolved stage-1 config, model and weights digest."""
+    """A trained expert: its run folder, resolved stage-1 config, model and weights digest.
+
+    ``flow_method`` is the optical-flow method its training inputs were made with (resolved:
+    never ``auto``), which its inputs must be made with again wherever it is used; experts
+    without flow carry it too and ignore it.
+    """
 
     run_dir: Path
     config: TrainExpertConfig
     model: FastRCNNExpert
     weights_sha256: str
+    flow_method: str = "dis"
 
     @property
     def modality(self) -> str:
@@ -57,7 +65,31 @@ def load_expert_run(run_dir: str | Path) -> ExpertRun:
                            f"({str(exc).splitlines()[0]})") from None
     model.eval()
     digest = hashlib.sha256(weights.read_bytes()).hexdigest()
-    return ExpertRun(run_dir=run_dir, config=cfg, model=model, weights_sha256=digest)
+    return ExpertRun(run_dir=run_dir, config=cfg, model=model, weights_sha256=digest,
+                     flow_method=_trained_flow_method(run_dir, cfg.flow_method))
+
+
+def _trained_flow_method(run_dir: Path, configured: str) -> str:
+    """The resolved flow method ``config.json`` records (``flow_method_resolved``). ``auto``
+    follows the installation, so a run is never read back through it: a run without the
+    record (none written by this version) resolved ``auto`` to DIS, the CPU's method then."""
+    saved = read_json(run_dir / "config.json", "run config")
+    recorded = saved.get("flow_method_resolved")
+    if isinstance(recorded, str) and recorded != "auto":
+        return recorded
+    return "dis" if configured == "auto" else configured
+
+
+def flow_settings_for(runs: list[ExpertRun]) -> FlowSettings:
+    """The flow settings that the flow-reading experts among ``runs`` were trained with (the
+    defaults when none reads flow). Experts whose flow was made differently cannot share one
+    input stream: AdafuseError naming them."""
+    flow_runs = [r for r in runs if get_modality(r.modality).needs_flow]
+    methods = {r.flow_method for r in flow_runs}
+    if len(methods) > 1:
+        raise AdafuseError("the flow experts were trained on different optical flow: "
+                           + ", ".join(f"{r.run_dir} ({r.flow_method})" for r in flow_runs))
+    return FlowSettings(method=methods.pop() if methods else "auto")
 
 
 _SHARED_KEYS = ("arch", "scale", "proposal_min_height", "proposal_max_height",

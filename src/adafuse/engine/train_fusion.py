@@ -41,7 +41,6 @@ from torch.utils.data import ConcatDataset, Dataset
 from adafuse.core.errors import AdafuseError
 from adafuse.core.files import tensor_digest, write_json
 from adafuse.data.annotations import condition_order, load_dataset_index
-from adafuse.data.flow import FlowSettings
 from adafuse.data.multimodal import MultiModalBatch, MultiModalDataset, collate_multimodal
 from adafuse.detector import FUSION_METHODS, FusedDetector, build_fusion_head, frame_context
 from adafuse.engine import stages
@@ -50,6 +49,7 @@ from adafuse.engine.common import run_distributed
 from adafuse.engine.experts_io import (
     ExpertRun,
     check_compatible,
+    flow_settings_for,
     load_expert_run,
     shared_proposals,
 )
@@ -79,7 +79,7 @@ from adafuse.ops import RegionSampler, SlidingWindowProposals, sample_regions
 
 __all__ = ["LOG_FIELDS", "TRAIN_SPLITS", "TrainFusionConfig", "TrainFusionResult",
            "build_fusion_config", "build_fused_detector", "build_fusion_optimizer",
-           "flow_settings_for", "frames_report", "fusion_training_step",
+           "frames_report", "fusion_training_step",
            "mean_weights_by_condition", "train_fusion"]
 
 LOG_FIELDS = ("step", "epoch", "lr", "loss", "fg_fraction", "mean_gate_weights",
@@ -175,12 +175,6 @@ def build_fused_detector(method: str, runs: list[ExpertRun], box_source: str = "
         method, runs[0].config.arch, len(runs), c, p, gate_input)
     return FusedDetector(experts=experts, modalities=[r.modality for r in runs], method=method,
                          fusion_head=head, box_source=box_source)
-
-
-def flow_settings_for(runs: list[ExpertRun]) -> FlowSettings:
-    """The optical-flow settings of the flow expert among ``runs`` (default settings if none)."""
-    flow_runs = [r for r in runs if "flow" in r.modality]
-    return FlowSettings(method=flow_runs[0].config.flow_method if flow_runs else "auto")
 
 
 @dataclass
