@@ -137,3 +137,18 @@ def test_a_run_is_read_back_with_the_flow_it_was_trained_on(tmp_path):
     assert flow_settings_for([run("rgb", "dis"), run("depth", "dis")]).method == "auto"
     with pytest.raises(AdafuseError, match="different optical flow"):
         flow_settings_for([run("flow", "dis"), run("rgb+depth+flow", "farneback")])
+
+
+def test_flow_quality_measures_by_hand():
+    from benchmark_scripts import load_benchmark_script
+
+    fq = load_benchmark_script("flow_quality")
+    # Pairs (2, 1) (3, 1) (3, 2) won, (2, 2) tied: (3 + 0.5) / 4.
+    assert fq.auc([2.0, 3.0], [1.0, 2.0]) == 0.875
+    assert np.isnan(fq.auc([], [1.0]))
+    magnitude = np.arange(100, dtype=np.float32).reshape(10, 10)
+    assert fq.box_statistic(magnitude, (0, 0, 10, 1)) == pytest.approx(8.1)  # 0..9
+    occupied = np.zeros((10, 10), bool)
+    occupied[:, :5] = True
+    boxes = fq.background_boxes(np.random.default_rng(0), occupied, 3, 4, 5)
+    assert boxes and all(x0 >= 5 and x1 - x0 == 3 and y1 - y0 == 4 for x0, y0, x1, y1 in boxes)
