@@ -40,7 +40,7 @@ class ExpertRun:
     config: TrainExpertConfig
     model: FastRCNNExpert
     weights_sha256: str
-    flow_method: str = "dis"
+    flow_method: str
 
     @property
     def modality(self) -> str:
