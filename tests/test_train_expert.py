@@ -376,3 +376,18 @@ def test_a_roi_align_expert_trains_and_reloads_with_its_pooling(tiny_data, tmp_p
     assert saved["arch"] == "cifarnet-bn-align" and saved["optimizer"] == "adamw"
     run = load_expert_run(tmp_path / "align")
     assert run.model.head.pooling == "align"
+
+
+def test_a_flow_run_does_not_resume_on_other_flow_than_it_began_with(tiny_data, tmp_path,
+                                                                    monkeypatch):
+    import adafuse.data.flow as flow_module
+
+    real = flow_module.resolve_flow_method
+    monkeypatch.setattr(flow_module, "resolve_flow_method",
+                        lambda m: "dis" if m == "auto" else real(m))
+    train_expert(_cfg(tiny_data, tmp_path / "run", modality="flow", iters=2,
+                      checkpoint_every=2))
+    monkeypatch.setattr(flow_module, "resolve_flow_method", real)  # auto: farneback again
+    with pytest.raises(AdafuseError, match="flow_method_resolved: 'dis' -> 'farneback'"):
+        train_expert(_cfg(tiny_data, tmp_path / "run", modality="flow", iters=4,
+                          checkpoint_every=2), resume=True)

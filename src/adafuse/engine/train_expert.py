@@ -529,8 +529,11 @@ def _train(cfg: TrainExpertConfig, resume: bool, device: torch.device, rank: int
         # "imagenet" is a name, not a path: compared as it is.
         paths = {"data", "out", "negative_images"} | (
             {"init_weights"} if cfg.init_weights != IMAGENET else set())
-        settings = {**cfg.to_dict(), **{k: resolved[k] for k in ("negative_images_sha256",)
-                                        if k in resolved}}
+        # auto follows the installation, so a flow run is compared on the method it resolved
+        # to: it must not go on with other flow than it began with.
+        recorded = ("negative_images_sha256",) + (
+            ("flow_method_resolved",) if get_modality(cfg.modality).needs_flow else ())
+        settings = {**cfg.to_dict(), **{k: resolved[k] for k in recorded if k in resolved}}
         ckpt = restore_checkpoint(ckpt_path, settings=settings, resumable=resumable,
                                   path_keys=paths, model=model,
                                   optimizer=optimizer, scheduler=scheduler, what="model")
