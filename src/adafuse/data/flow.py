@@ -46,6 +46,7 @@ from adafuse.core.errors import AdafuseError
 from adafuse.core.files import atomic_write_bytes
 
 __all__ = [
+    "AUTO_BEFORE_RECORD",
     "FLOW_ENCODING_VERSION",
     "FLOW_METHODS",
     "FlowCache",
@@ -59,6 +60,9 @@ __all__ = [
 ]
 
 FLOW_METHODS = ("auto", "dis", "farneback", "brox")
+# What ``auto`` resolved to on a CPU before runs and model manifests recorded the resolved
+# method: a run or manifest that still says ``auto`` was made with it, whatever auto means now.
+AUTO_BEFORE_RECORD = "dis"
 # Bump when the encoding or the way flow is computed changes: it is part of the cache key.
 FLOW_ENCODING_VERSION = 1
 

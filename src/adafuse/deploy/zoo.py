@@ -42,7 +42,7 @@ from safetensors.torch import save as st_save
 from torch import Tensor, nn
 
 from adafuse.core.errors import AdafuseError
-from adafuse.data.flow import FLOW_METHODS, FlowSettings
+from adafuse.data.flow import AUTO_BEFORE_RECORD, FLOW_METHODS, FlowSettings
 from adafuse.data.modalities import get_modality
 from adafuse.detector import (
     FUSION_METHODS,
@@ -290,9 +290,9 @@ def _load_shipped(folder: Path) -> ShippedModel:
         _load_module_weights(expert, file, entry.get("sha256"), f"{arch} {mod} expert")
         experts.append(expert.eval())
     if flow.method == "auto" and any(get_modality(mod).needs_flow for mod in modalities):
-        # Saved before manifests recorded the resolved method, when auto meant DIS on a CPU;
-        # the model's flow must be made as it was in training, not as auto resolves today.
-        flow = FlowSettings(method="dis", max_flow_fraction=flow.max_flow_fraction)
+        # Saved before manifests recorded the resolved method: the model's flow must be made
+        # as it was in training, not as auto resolves today.
+        flow = FlowSettings(method=AUTO_BEFORE_RECORD, max_flow_fraction=flow.max_flow_fraction)
     head = None
     if method is not None:
         c, p, _ = experts[0].feature_shape

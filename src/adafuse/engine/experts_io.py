@@ -13,7 +13,7 @@ from torch import nn
 
 from adafuse.core.errors import AdafuseError
 from adafuse.core.files import read_json
-from adafuse.data.flow import FlowSettings
+from adafuse.data.flow import AUTO_BEFORE_RECORD, FlowSettings
 from adafuse.data.modalities import get_modality
 from adafuse.detector import build_fusion_head
 from adafuse.engine.checkpoint import load_weights
@@ -72,12 +72,12 @@ def load_expert_run(run_dir: str | Path) -> ExpertRun:
 def _trained_flow_method(run_dir: Path, configured: str) -> str:
     """The resolved flow method ``config.json`` records (``flow_method_resolved``). ``auto``
     follows the installation, so a run is never read back through it: a run without the
-    record (none written by this version) resolved ``auto`` to DIS, the CPU's method then."""
+    record (none written by this version) and ``auto`` gets `AUTO_BEFORE_RECORD`."""
     saved = read_json(run_dir / "config.json", "run config")
     recorded = saved.get("flow_method_resolved")
     if isinstance(recorded, str) and recorded != "auto":
         return recorded
-    return "dis" if configured == "auto" else configured
+    return AUTO_BEFORE_RECORD if configured == "auto" else configured
 
 
 def flow_settings_for(runs: list[ExpertRun]) -> FlowSettings:
