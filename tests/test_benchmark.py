@@ -7,6 +7,7 @@ import json
 import math
 
 import pytest
+import torch
 
 from adafuse.core.errors import AdafuseError
 from adafuse.engine.bench_report import condition_table, format_table, main_table, table_rows
@@ -192,17 +193,20 @@ def test_tables_give_mean_and_sample_std_over_seeds():
 def test_tiny_benchmark_end_to_end_and_reuse(tiny_data, tmp_path):
     cfg = BenchmarkConfig(data=str(tiny_data), out=str(tmp_path / "bench"),
                           modalities=("rgb", "depth"), channel_fusion=False, expert_iters=2,
-                          fusion_iters=2, jobs=2, val_images=2, max_test_images=2,
+                          fusion_iters=2, jobs=2, threads=1, val_images=2, max_test_images=2,
                           progress=False)
     logs: list[str] = []
+    threads_before = torch.get_num_threads()
     first = run_benchmark(cfg, log=logs.append)
+    assert torch.get_num_threads() == threads_before  # the evaluation's threads are restored
     assert len(first.trained) == 5 and not first.reused
     report = first.reports["seed0/cifarnet-bn-align"]
     assert {"expert:rgb", "expert:depth", "mode-rgbd", "mode-rgbd/switching", "late-rgbd",
             "average-rgbd"} <= set(report["methods"])
     bench = json.loads((tmp_path / "bench" / "benchmark.json").read_text())
     assert bench["groups"][0]["runs"][0] == "runs/seed0/cifarnet-bn-align/rgb"
-    assert (tmp_path / "bench" / "runs/seed0/cifarnet-bn-align/rgb/train.log").is_file()
+    train_log = tmp_path / "bench" / "runs/seed0/cifarnet-bn-align/rgb/train.log"
+    assert train_log.read_text().startswith("benchmark job: 1 CPU thread\n")
     logs.clear()
     again = run_benchmark(cfg, log=logs.append)
     assert again.trained == [] and len(again.reused) == 5

@@ -90,6 +90,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    "your own experts, to compare fusions on them")
     p.add_argument("--jobs", type=positive_int, default=2,
                    help="runs trained at once (the CPU threads are shared between them)")
+    p.add_argument("--threads", type=positive_int, default=None,
+                   help="CPU threads of each training job and of the evaluation (default: the "
+                   "machine's cores divided by --jobs; on a machine busy with other work, "
+                   "fewer threads than that run faster)")
     p.add_argument("--max-test-images", type=non_negative_int, default=0,
                    help="evaluate on at most this many evenly spaced test frames (0: all)")
     add_protocol_options(p)
@@ -112,7 +116,8 @@ def run(args: argparse.Namespace) -> int:
         fusion_iters=args.fusion_iters, expert_lr=args.expert_lr,
         fusion_lr=args.fusion_lr, fusion_optimizer=args.fusion_optimizer,
         expert_cache=args.expert_cache,
-        scale=args.scale, jobs=args.jobs, channel_fusion=not args.no_channel_fusion,
+        scale=args.scale, jobs=args.jobs, threads=args.threads,
+        channel_fusion=not args.no_channel_fusion,
         augment=not args.no_augment, flow_method=args.flow_method,
         max_test_images=args.max_test_images or None,
         given_experts=tuple(args.expert), device=args.device,

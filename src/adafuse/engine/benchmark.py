@@ -99,6 +99,9 @@ class BenchmarkConfig:
     expert_cache: bool = False
     scale: float = 1.0
     jobs: int = 2
+    # CPU threads of each training job and of the evaluation; None: the machine's cores
+    # divided by `jobs` (on a machine shared with other work, fewer is faster)
+    threads: int | None = None
     channel_fusion: bool = True
     augment: bool = True  # the experts' training augmentation (train-expert's defaults)
     # train-expert --flow-method of the experts that read optical flow (others ignore flow)
@@ -311,6 +314,8 @@ def _job_main(kind: str, settings: dict[str, Any], resume: bool, threads: int,
     try:
         with open(run_dir / "train.log", "a") as fh, contextlib.redirect_stdout(fh), \
                 contextlib.redirect_stderr(fh):
+            # Speeds in the log mean little without the threads they ran on.
+            print(f"benchmark job: {threads} CPU thread{'s' if threads > 1 else ''}", flush=True)
             if kind == "expert":
                 train_expert(build_train_config(**settings), resume=resume)
             else:
@@ -438,14 +443,43 @@ def run_benchmark(cfg: BenchmarkConfig, *, log: Callable[[str], None] = print
     if reused:
         log(f"reusing {len(reused)} finished runs with the same settings")
     workers = max(1, min(cfg.jobs, len(jobs)))
-    threads = max(1, (os.cpu_count() or 1) // workers)
+    threads = cfg.threads or max(1, (os.cpu_count() or 1) // workers)
     root.mkdir(parents=True, exist_ok=True)
     timings = {"train": time.perf_counter()}
     seconds = _train_all(jobs, states, workers, threads, cfg.progress, log)
     timings["train"] = time.perf_counter() - timings["train"]
-    reports: dict[str, dict[str, Any]] = {}
     timings["evaluate"] = time.perf_counter()
     protocol = CaltechProtocol.from_record(cfg.protocol)
+    with _torch_threads(cfg.threads):
+        reports = _evaluate_groups(cfg, root, groups, protocol, log)
+    timings["evaluate"] = time.perf_counter() - timings["evaluate"]
+    write_json(root / "benchmark.json", {
+        **cfg.to_dict(), "data": str(Path(cfg.data).resolve()), "groups": groups,
+        "train_seconds": seconds})
+    return BenchmarkResult(config=cfg, groups=groups, reports=reports,
+                           trained=sorted(seconds), reused=reused, seconds=timings)
+
+
+@contextlib.contextmanager
+def _torch_threads(threads: int | None):
+    """torch's intra-op threads set to ``threads`` inside the block (None: unchanged)."""
+    import torch
+
+    before = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _evaluate_groups(cfg: BenchmarkConfig, root: Path, groups: list[dict[str, Any]],
+                     protocol: CaltechProtocol | None, log: Callable[[str], None]
+                     ) -> dict[str, dict[str, Any]]:
+    """Evaluate every group on the test split, reusing a report whose runs, frame count and
+    protocol did not change; returns {"seed<S>/<arch>": report}."""
+    reports: dict[str, dict[str, Any]] = {}
     for g in groups:
         key = f"seed{g['seed']}/{g['arch']}"
         path = root / g["report"]
@@ -469,9 +503,4 @@ def run_benchmark(cfg: BenchmarkConfig, *, log: Callable[[str], None] = print
         write_json(path.with_suffix(".frames.json"), frames)
         write_json(path, report)
         reports[key] = report
-    timings["evaluate"] = time.perf_counter() - timings["evaluate"]
-    write_json(root / "benchmark.json", {
-        **cfg.to_dict(), "data": str(Path(cfg.data).resolve()), "groups": groups,
-        "train_seconds": seconds})
-    return BenchmarkResult(config=cfg, groups=groups, reports=reports,
-                           trained=sorted(seconds), reused=reused, seconds=timings)
+    return reports
