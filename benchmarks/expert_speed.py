@@ -116,7 +116,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per measurement")
     parser.add_argument("--chunk", type=int, default=0,
                         help="regions per head call (0: all at once, the separable path)")
-    parser.add_argument("--train-steps", type=int, default=3, help="timed training steps")
+    parser.add_argument("--train-steps", type=int, default=3,
+                        help="timed training steps (0: no training measurement)")
     parser.add_argument("--arch", nargs="*", default=list(ARCHITECTURES),
                         help="architectures to measure")
     args = parser.parse_args()
@@ -134,6 +135,8 @@ def main() -> None:
               f"{100 * r['backbone_gflops'] / mm:6.0f}% {1000 * r['head_s']:7.1f}ms "
               f"{r['head_gflop']:6.2f} {r['head_gflops']:8.1f} "
               f"{1000 * (r['backbone_s'] + r['head_s']):7.1f}ms")
+    if args.train_steps <= 0:
+        return
     print("training (2 images, 128 regions per step, forward + backward + SGD):")
     for arch in args.arch:
         for size in ((480, 640), (240, 320)):
