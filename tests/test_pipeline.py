@@ -197,7 +197,7 @@ def _assert_same(reference, candidates):
 @pytest.mark.parametrize("arch,gate_input", [
     ("cifarnet-bn-align", "regions"), ("cifarnet-bn-align", "regions+frame"),
     ("cifarnet-bn-align", "regions+scores"), ("cifarnet", "regions"),
-    ("googlenet-xxs", "regions")])
+    ("googlenet-xxs", "regions"), ("googlenet-xxs-bn-align", "regions")])
 def test_every_method_on_the_candidates_equals_the_reference(tiny_data, arch, gate_input):
     model = random_model(seed=2, arch=arch, gate_input=gate_input)
     detectors = _detectors(model, extra_rules=arch == "cifarnet-bn-align")
@@ -250,6 +250,20 @@ def test_an_unbounded_rule_scores_every_window():
     sharpened = RegionPipeline(experts=experts,
                                detectors=_detectors(model, extra_rules=True))
     assert not bounded._score_all and sharpened._score_all
+
+
+@pytest.mark.parametrize("arch,table", [("googlenet-xxs-bn-align", True),
+                                        ("googlenet-xxs", False), ("cifarnet", False)])
+def test_late_fusion_reads_the_table_where_the_features_are_aligned_maps(arch, table):
+    # GoogLeNet-xxs-BN-Align's head is not linear (no candidates of its own from a table),
+    # but its region features are RoI Align maps: late fusion still needs no window scored
+    # by its head, so the pipeline is not sent down the reference path.
+    model = random_model(seed=2, arch=arch)
+    experts = dict(zip(model.modalities, model.experts, strict=True))
+    pipeline = RegionPipeline(experts=experts, detectors=_detectors(model))
+    assert ("late" in pipeline._late_tables) is table
+    assert pipeline._score_all is not table
+    assert not pipeline._prefilters
 
 
 def test_the_pipeline_refuses_two_experts_for_one_modality():

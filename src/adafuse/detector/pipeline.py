@@ -8,8 +8,10 @@ work in proportion to the windows that can be detected:
 1. candidates: for an expert with a linear head on RoI Align maps (CifarNet-BN-Align), its
    logit of every window from the separable table (`AlignPrefilter`); for late fusion, its
    logits of every window from the same table (`LateFusionTable`: no pooled maps, no
-   concatenation). The candidates are the windows that some present expert, or late fusion,
-   scores above the threshold (less `PREFILTER_MARGIN`, far above float rounding);
+   concatenation; it needs only experts whose region features are RoI Align maps, so it
+   serves GoogLeNet-xxs-BN-Align's late fusion too). The candidates are the windows that
+   some present expert, or late fusion, scores above the threshold (less
+   `PREFILTER_MARGIN`, far above float rounding);
 2. exact outputs on the candidates only: pooled maps (torchvision's ``roi_align``), each
    expert's head modules, boxes;
 3. per method: the exact pruning of the evaluation (a rule bounded by its experts, such as
@@ -17,9 +19,10 @@ work in proportion to the windows that can be detected:
    the fusion head once per head and kept set (MoDE and switching share a gate), the rule
    (`adafuse.fusion.rules`, via `FusedDetector.fuse`), clipping, NMS, at most 100.
 
-Experts without a linear RoI Align head (RoI max pooling, GoogLeNet-xxs) and rules not bounded
-by their experts (other than late fusion with its table) score every window with their own
-modules: the reference path, which ``candidates=False`` forces for everything. Both give the
+Experts without a linear RoI Align head (RoI max pooling, GoogLeNet-xxs) score every window
+with their own modules to find their candidates; rules not bounded by their experts (other
+than late fusion with its table) make every method score every window: the reference path,
+which ``candidates=False`` forces for everything. Both give the
 same detections up to float32 rounding (tests/test_pipeline.py).
 
 Per-frame weights are the mean over the frame's detections; with none, over the regions some
@@ -33,7 +36,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from adafuse.fusion import LateFusionRule, MissingSensorError, check_sensors
 from adafuse.models.expert import ExpertOutput, FastRCNNExpert
@@ -50,7 +53,8 @@ from .tables import (
     probability_logit,
 )
 
-__all__ = ["PIPELINE_STAGES", "FrameOutput", "RegionPipeline", "uses_table"]
+__all__ = ["PIPELINE_STAGES", "FrameOutput", "RegionPipeline", "features_are_aligned_maps",
+           "uses_table"]
 
 PERSON = 1
 
@@ -75,6 +79,13 @@ class FrameOutput:
     weights: Tensor
     frame_weights: Tensor
     skipped: str | None = None
+
+
+def features_are_aligned_maps(expert: FastRCNNExpert) -> bool:
+    """Whether the expert's region features (what late fusion reads) are RoI Align of its
+    backbone map as they are, no layer between: then late fusion's table applies to it,
+    whatever its own head does after (CifarNet-BN-Align, GoogLeNet-xxs-BN-Align)."""
+    return expert.head.pooling == "align" and isinstance(expert.head.conv, nn.Identity)
 
 
 def uses_table(expert: FastRCNNExpert) -> bool:
@@ -128,7 +139,7 @@ class RegionPipeline:
             for name, d in self.detectors.items()
             if candidates and isinstance(d.rule, LateFusionRule)
             and LateFusionTable.applies(d.fusion_head)
-            and all(m in self._prefilters for m in d.modalities)}
+            and all(features_are_aligned_maps(self.experts[m]) for m in d.modalities)}
         # Every window where a rule is neither bounded by its experts nor has a table.
         self._score_all = not candidates or any(
             not d.rule.bounded_by_experts and name not in self._late_tables
