@@ -453,3 +453,27 @@ def test_hidden_layer_on_align_maps_matches_pooling_then_fc(arch):
                                torch.cat([o.features for o in parts]), rtol=1e-4, atol=1e-4)
     # The paper variant (conv after pooling) keeps the generic path.
     assert build_expert("googlenet-xxs").head._hidden_layer_on_maps() is None
+
+
+def test_window_scores_give_the_heads_outputs_without_pooled_maps():
+    """`FastRCNNHead.window_scores` (the evaluation's every-window pass of GoogLeNet-xxs-BN)
+    gives the eval-mode logits and deltas of pooling then the FC, in box order."""
+    torch.manual_seed(1)
+    head = build_expert("googlenet-xxs-bn-align").head.eval()
+    fmap = torch.rand(1, 128, 9, 12)
+    boxes = _proposals(144, 192, 300, 6)
+    assert head.scores_without_maps
+    logits, deltas = head.window_scores(fmap, [boxes])
+    with torch.no_grad():  # below DEDUP_MIN_REGIONS: RoI Align, then the layers
+        direct = head(fmap, [boxes])
+    assert logits.shape == (300, 2) and deltas.shape == (300, 8)
+    torch.testing.assert_close(logits, direct.class_logits, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(deltas, direct.box_deltas, rtol=1e-4, atol=1e-4)
+    # Heads that need each region's maps, and a head in training mode, are refused.
+    for arch in ("googlenet-xxs", "cifarnet-bn-align"):
+        other = build_expert(arch).head.eval()
+        assert not other.scores_without_maps
+        with pytest.raises(ValueError, match="one hidden FC layer"):
+            other.window_scores(torch.rand(1, other.in_channels, 9, 12), [boxes])
+    with pytest.raises(ValueError, match="eval"):
+        head.train().window_scores(fmap, [boxes])

@@ -217,11 +217,10 @@ def test_every_method_on_the_candidates_equals_the_reference(tiny_data, arch, ga
     assert sum(len(f.result.det_scores) for f in runs[False]["mode-gated"].frames) > 0
 
 
-def test_no_window_outside_the_candidates_scores_above_the_threshold(tiny_data):
-    model = random_model(seed=3, arch="cifarnet-bn-align")
-    detectors = _detectors(model, extra_rules=False)
-    experts = dict(zip(model.modalities, model.experts, strict=True))
-    pipeline = RegionPipeline(experts=experts, detectors=detectors, singles=model.modalities)
+def _mask_and_every_window(pipeline, model, tiny_data):
+    """The pipeline's candidate mask on the first test frame (every sensor present), the
+    frame's windows and every expert's outputs on every window."""
+    experts = pipeline.experts
     ds = MultiModalDataset(root=tiny_data, split="test", modalities=list(model.modalities))
     sample = ds[0]
     windows = model.proposals.build(sample.size[0])(sample.size)
@@ -230,6 +229,16 @@ def test_no_window_outside_the_candidates_scores_above_the_threshold(tiny_data):
                                                               strict=True)}
         mask = pipeline.candidate_mask(fmaps, windows, dict.fromkeys(experts, True))
         outs = {m: e.score_feature_map(fmaps[m], [windows]) for m, e in experts.items()}
+    return mask, windows, outs
+
+
+def test_no_window_outside_the_candidates_scores_above_the_threshold(tiny_data):
+    model = random_model(seed=3, arch="cifarnet-bn-align")
+    detectors = _detectors(model, extra_rules=False)
+    experts = dict(zip(model.modalities, model.experts, strict=True))
+    pipeline = RegionPipeline(experts=experts, detectors=detectors, singles=model.modalities)
+    mask, windows, outs = _mask_and_every_window(pipeline, model, tiny_data)
+    with torch.no_grad():
         late = detectors["late"].fuse(list(outs.values()), [windows]).fused_probs[:, 1]
     assert 0 < int(mask.sum()) < len(windows)  # the test means something
     for m, out in outs.items():
@@ -264,6 +273,22 @@ def test_late_fusion_reads_the_table_where_the_features_are_aligned_maps(arch, t
     assert ("late" in pipeline._late_tables) is table
     assert pipeline._score_all is not table
     assert not pipeline._prefilters
+
+
+def test_googlenet_bn_candidates_come_without_every_windows_pooled_maps(tiny_data):
+    # GoogLeNet-xxs-BN-Align scores every window from per-bin maps (no window's pooled maps);
+    # only its candidates are pooled, and no window outside them scores above the threshold.
+    model = random_model(seed=3, arch="googlenet-xxs-bn-align")
+    experts = dict(zip(model.modalities, model.experts, strict=True))
+    pipeline = RegionPipeline(experts=experts, detectors=_detectors(model),
+                              singles=model.modalities)
+    assert pipeline._map_free == set(model.modalities)
+    assert RegionPipeline(experts=experts, detectors={}, candidates=False)._map_free == set()
+    mask, windows, outs = _mask_and_every_window(pipeline, model, tiny_data)
+    above = {m: out.class_probs[:, 1] > 0.05 for m, out in outs.items()}
+    assert 0 < int(mask.sum()) < len(windows) and any(bool(a.any()) for a in above.values())
+    for m, a in above.items():
+        assert not bool((a & ~mask).any()), m
 
 
 def test_the_pipeline_refuses_two_experts_for_one_modality():

@@ -19,8 +19,11 @@ work in proportion to the windows that can be detected:
    the fusion head once per head and kept set (MoDE and switching share a gate), the rule
    (`adafuse.fusion.rules`, via `FusedDetector.fuse`), clipping, NMS, at most 100.
 
-Experts without a linear RoI Align head (RoI max pooling, GoogLeNet-xxs) score every window
-with their own modules to find their candidates; rules not bounded by their experts (other
+Experts without a linear RoI Align head score every window to find their candidates: with
+one hidden FC layer on RoI Align maps (GoogLeNet-xxs-BN-Align) from per-bin maps, no window's
+pooled maps (`FastRCNNHead.window_scores`; the maps of the candidates alone are pooled in step
+2); with RoI max pooling (CifarNet, GoogLeNet-xxs) with their own modules on every distinct
+RoI. Rules not bounded by their experts (other
 than late fusion with its table) make every method score every window: the reference path,
 which ``candidates=False`` forces for everything. Both give the
 same detections up to float32 rounding (tests/test_pipeline.py).
@@ -134,6 +137,9 @@ class RegionPipeline:
         self.candidates = bool(candidates)
         self._prefilters = {m: AlignPrefilter.from_head(e.head) for m, e in self.experts.items()
                             if candidates and uses_table(e)}
+        # Experts that score every window without pooled maps (step 2 pools their candidates).
+        self._map_free = {m for m, e in self.experts.items()
+                          if candidates and not uses_table(e) and e.head.scores_without_maps}
         self._late_tables = {
             name: LateFusionTable(head=d.fusion_head, feature_shape=d.experts[0].feature_shape)
             for name, d in self.detectors.items()
@@ -177,7 +183,7 @@ class RegionPipeline:
         thr = self.score_threshold
         used = self._used(feature_maps, present)
         # 1. Candidates (every window where a method has no exact bound).
-        keep, full = self._candidates(feature_maps, windows, present, used, clock)
+        keep, full, scores = self._candidates(feature_maps, windows, present, used, clock)
         n = int(windows.shape[0])
         rows = (torch.arange(n, device=windows.device) if self._score_all
                 else torch.nonzero(keep).squeeze(1))
@@ -185,7 +191,10 @@ class RegionPipeline:
         regions = windows[rows]
         outputs = {}
         for m in used:
-            if m in full:
+            if m in scores:
+                outputs[m] = self._pool_candidates(m, feature_maps[m], regions, rows, scores[m],
+                                                   clock)
+            elif m in full:
                 outputs[m] = full[m] if self._score_all else full[m].select(keep)
             else:
                 outputs[m] = self._score_windows(m, feature_maps[m], windows, regions, clock)
@@ -225,18 +234,19 @@ class RegionPipeline:
         """(R,) bool: the windows the pipeline scores exactly (step 1); no method can detect
         a window outside them. All windows on the reference path."""
         used = self._used(feature_maps, present)
-        keep, _ = self._candidates(feature_maps, windows, present, used, _Clock(None))
+        keep, _, _ = self._candidates(feature_maps, windows, present, used, _Clock(None))
         return torch.ones_like(keep) if self._score_all else keep
 
     def _candidates(self, feature_maps: Mapping[str, Tensor], windows: Tensor,
                     present: Mapping[str, bool], used: Sequence[str], clock: _Clock
-                    ) -> tuple[Tensor, dict[str, ExpertOutput]]:
-        """The candidate mask (R,) and the outputs on every window of the experts without a
-        table, which score every window to find theirs."""
+                    ) -> tuple[Tensor, dict[str, ExpertOutput], dict[str, tuple[Tensor, Tensor]]]:
+        """The candidate mask (R,); the outputs on every window of the experts that score
+        every window with their modules; the class logits (R, 2) and box deltas (R, 8) of
+        every window of the experts that score them without pooled maps (``_map_free``)."""
         floor = probability_logit(self.score_threshold) - PREFILTER_MARGIN
         keep = torch.zeros(int(windows.shape[0]), dtype=torch.bool, device=windows.device)
         if self._score_all:  # every window is scored anyway: no table to consult
-            return keep, {}
+            return keep, {}, {}
         for m in used:
             if m in self._prefilters:
                 table = self._table(windows, feature_maps[m].shape[-2:], self.experts[m])
@@ -250,12 +260,30 @@ class RegionPipeline:
                 keep |= (logits[:, PERSON] - logits[:, 1 - PERSON]) > floor
         clock.lap("table")
         full: dict[str, ExpertOutput] = {}
+        scores: dict[str, tuple[Tensor, Tensor]] = {}
         for m in used:
-            if m not in self._prefilters:
+            if m in self._map_free:
+                scores[m] = self.experts[m].head.window_scores(feature_maps[m], [windows])
+                keep |= torch.softmax(scores[m][0], dim=1)[:, PERSON] > self.score_threshold
+            elif m not in self._prefilters:
                 full[m] = self.experts[m].score_feature_map(feature_maps[m], [windows])
                 keep |= full[m].class_probs[:, PERSON] > self.score_threshold
         clock.lap("heads")
-        return keep, full
+        return keep, full, scores
+
+    def _pool_candidates(self, m: str, fmap: Tensor, regions: Tensor, rows: Tensor,
+                         scores: tuple[Tensor, Tensor], clock: _Clock) -> ExpertOutput:
+        """Expert m's outputs on the candidate windows ``regions`` (rows ``rows`` of the
+        windows) from its every-window ``scores`` (logits, deltas): only the candidates'
+        maps (what the gate reads) are pooled, by torchvision's RoI Align."""
+        head = self.experts[m].head
+        features = head.conv(head.pool(fmap, [regions]))
+        clock.lap("pooling")
+        logits, deltas = scores[0][rows], scores[1][rows]
+        return ExpertOutput(distinct_features=features, class_logits=logits,
+                            class_probs=torch.softmax(logits, dim=1), box_deltas=deltas,
+                            regions_per_image=(int(regions.shape[0]),),
+                            frame_features=fmap.mean(dim=(2, 3)))
 
     def _score_windows(self, m: str, fmap: Tensor, windows: Tensor, regions: Tensor,
                        clock: _Clock) -> ExpertOutput:

@@ -252,16 +252,7 @@ class FastRCNNHead(nn.Module):
         per window tensor and map size), ~2x faster than ``roi_align``, the same up to float32
         rounding. The maps stay in the table's order (``feature_rows``)."""
         fmap = feature_map if feature_map.dtype == torch.float64 else feature_map.float()
-
-        def build() -> list[AlignWindowTable]:
-            return [AlignWindowTable.build(boxes=b.to(fmap.device), feature_size=size,
-                                           pool_size=self.pool_size,
-                                           spatial_scale=self.spatial_scale,
-                                           sampling_ratio=ALIGN_SAMPLING_RATIO,
-                                           dtype=fmap.dtype) for b in boxes]
-
-        size = tuple(fmap.shape[-2:])
-        tables = self._memoised("align", boxes, (size, fmap.dtype), build)
+        tables = self._align_tables(fmap, boxes)
         pooled = [t.pool(fmap[i]) for i, t in enumerate(tables)]
         offsets = [0]
         for t in tables[:-1]:
@@ -272,12 +263,56 @@ class FastRCNNHead(nn.Module):
         hidden_layer = self._hidden_layer_on_maps()
         if hidden_layer is None:
             return self._outputs_of_rows(maps, rows)
-        hidden = torch.relu(torch.cat([
-            t.sum_over_bins_channels(self._bin_maps(hidden_layer, fmap[i:i + 1]))
-            for i, t in enumerate(tables)]) + hidden_layer.bias.to(fmap.dtype))
-        hidden = hidden.to(feature_map.dtype)
+        hidden = self._hidden_of_windows(hidden_layer, fmap, tables).to(feature_map.dtype)
         return HeadOutput(features=maps, class_logits=self.cls_score(hidden),
                           box_deltas=self.bbox_pred(hidden), feature_rows=rows)
+
+    def _align_tables(self, fmap: Tensor, boxes: Sequence[Tensor]) -> list[AlignWindowTable]:
+        """One `AlignWindowTable` per image, kept for the same box tensors and map size."""
+
+        def build() -> list[AlignWindowTable]:
+            return [AlignWindowTable.build(boxes=b.to(fmap.device), feature_size=size,
+                                           pool_size=self.pool_size,
+                                           spatial_scale=self.spatial_scale,
+                                           sampling_ratio=ALIGN_SAMPLING_RATIO,
+                                           dtype=fmap.dtype) for b in boxes]
+
+        size = tuple(fmap.shape[-2:])
+        return self._memoised("align", boxes, (size, fmap.dtype), build)
+
+    def _hidden_of_windows(self, layer: nn.Linear, fmap: Tensor,
+                           tables: Sequence[AlignWindowTable]) -> Tensor:
+        """(sum R_i, K) the hidden layer's ReLU outputs of every window, in window order,
+        from per-bin maps summed over each window's bins (no pooled maps)."""
+        return torch.relu(torch.cat([
+            t.sum_over_bins_channels(self._bin_maps(layer, fmap[i:i + 1]))
+            for i, t in enumerate(tables)]) + layer.bias.to(fmap.dtype))
+
+    @property
+    def scores_without_maps(self) -> bool:
+        """Whether `window_scores` applies: RoI Align read by one hidden FC layer
+        (GoogLeNet-xxs-BN-Align), so every window's outputs need no pooled maps."""
+        return self.pooling == "align" and self._hidden_layer_on_maps() is not None
+
+    @torch.no_grad()
+    def window_scores(self, feature_map: Tensor, boxes: Sequence[Tensor]
+                      ) -> tuple[Tensor, Tensor]:
+        """Eval-mode class logits (R, num_classes) and box deltas (R, 4 * num_classes) of every
+        box, in box order, without pooling any region's maps: what `forward` gives on many
+        windows, for a head with `scores_without_maps`. The pooled maps (R x C x P x P floats,
+        440 MB for GoogLeNet-xxs-BN's 24k windows at 320x240) are what costs most there; a
+        caller that needs maps for a few of the windows pools those alone."""
+        if not self.scores_without_maps:
+            raise ValueError("window_scores needs RoI Align read by one hidden FC layer "
+                             f"(this head: pooling {self.pooling!r}, {len(self.fc)} layers)")
+        if self.training:
+            raise ValueError("window_scores gives eval-mode outputs (no dropout); call "
+                             "eval() on the head first")
+        fmap = feature_map if feature_map.dtype == torch.float64 else feature_map.float()
+        hidden_layer = self._hidden_layer_on_maps()
+        hidden = self._hidden_of_windows(hidden_layer, fmap, self._align_tables(fmap, boxes))
+        hidden = hidden.to(feature_map.dtype)
+        return self.cls_score(hidden), self.bbox_pred(hidden)
 
     def _hidden_layer_on_maps(self) -> nn.Linear | None:
         """The hidden FC layer when it reads the pooled maps directly (no 1x1 conv after
