@@ -4,11 +4,14 @@ backbone's achieved GFLOP/s next to this machine's matrix-multiply GFLOP/s, and 
     .venv/bin/python benchmarks/expert_speed.py                # 2 CPU threads (the default)
     .venv/bin/python benchmarks/expert_speed.py --threads 4 --device cuda
 
-The region head scores the default sliding windows of a 640x480 frame in one call, as
-`adafuse evaluate` does, which takes the head's separable path (the first layer computed once
-per feature-map cell, `FastRCNNHead.DEDUP_MIN_REGIONS`); ``--chunk N`` splits them into calls of
-N regions instead, and N of at most that threshold measures the generic path (pool every
-region, then the layers), whose pooled maps would otherwise not fit at once.
+The region head scores the default sliding windows of a 640x480 frame in one call, which
+takes the head's separable path (the first layer computed once per feature-map cell,
+`FastRCNNHead.DEDUP_MIN_REGIONS`); for a head with one hidden FC layer on RoI Align maps
+(`FastRCNNHead.scores_without_maps`) the call is `FastRCNNHead.window_scores`, no window's
+pooled maps, which is what `adafuse evaluate` runs on every window (it then pools the few
+candidates; not timed here). ``--chunk N`` splits the windows into calls of N regions of the
+head's `forward` instead, and N of at most that threshold measures the generic path (pool
+every region, then the layers), whose pooled maps would otherwise not fit at once.
 FLOPs are counted by `torch.utils.flop_counter.FlopCounterMode` (multiply-add =
 2 FLOPs; convolutions and matrix products only). Training speed: full steps (2 images, 128
 regions, forward, backward, SGD) on random images with 3 people each. Timing is the median of
@@ -69,6 +72,9 @@ def forward_times(arch: str, device: torch.device, repeats: int, chunk: int) -> 
     fmap = model.backbone(image)
 
     def head() -> None:
+        if not chunk and model.head.scores_without_maps:
+            torch.softmax(model.head.window_scores(fmap, [proposals])[0], dim=1)
+            return
         for part in torch.split(proposals, chunk or len(proposals)):
             out = model.head(fmap, [part])
             torch.softmax(out.class_logits, dim=1)
@@ -121,6 +127,9 @@ def main() -> None:
     parser.add_argument("--arch", nargs="*", default=list(ARCHITECTURES),
                         help="architectures to measure")
     args = parser.parse_args()
+    if args.train_steps < 0 or args.chunk < 0 or args.repeats < 1 or args.threads < 1:
+        parser.error("--train-steps and --chunk must be 0 or more, --repeats and --threads "
+                     "1 or more")
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     print(f"torch {torch.__version__}, device {device}, {torch.get_num_threads()} threads")

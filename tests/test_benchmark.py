@@ -6,10 +6,13 @@ from __future__ import annotations
 import json
 import math
 
+import cv2
 import pytest
 import torch
 
+from adafuse.core.device import cpu_threads
 from adafuse.core.errors import AdafuseError
+from adafuse.engine import benchmark as benchmark_module
 from adafuse.engine.bench_report import condition_table, format_table, main_table, table_rows
 from adafuse.engine.benchmark import (
     BenchmarkConfig,
@@ -190,15 +193,24 @@ def test_tables_give_mean_and_sample_std_over_seeds():
     assert "MoDE" in format_table(head, body)
 
 
-def test_tiny_benchmark_end_to_end_and_reuse(tiny_data, tmp_path):
+def test_tiny_benchmark_end_to_end_and_reuse(tiny_data, tmp_path, monkeypatch):
     cfg = BenchmarkConfig(data=str(tiny_data), out=str(tmp_path / "bench"),
                           modalities=("rgb", "depth"), channel_fusion=False, expert_iters=2,
                           fusion_iters=2, jobs=2, threads=1, val_images=2, max_test_images=2,
                           progress=False)
     logs: list[str] = []
-    threads_before = torch.get_num_threads()
-    first = run_benchmark(cfg, log=logs.append)
-    assert torch.get_num_threads() == threads_before  # the evaluation's threads are restored
+    evaluate_groups, seen = benchmark_module._evaluate_groups, []
+
+    def evaluate_counting_threads(*args, **kwargs):
+        seen.append((torch.get_num_threads(), cv2.getNumThreads()))
+        return evaluate_groups(*args, **kwargs)
+
+    monkeypatch.setattr(benchmark_module, "_evaluate_groups", evaluate_counting_threads)
+    with cpu_threads(3):  # neither 1 nor, on most machines, what it was
+        first = run_benchmark(cfg, log=logs.append)
+        # The evaluation ran on --threads (torch and OpenCV), and both are restored after it.
+        assert seen == [(1, 1)]
+        assert (torch.get_num_threads(), cv2.getNumThreads()) == (3, 3)
     assert len(first.trained) == 5 and not first.reused
     report = first.reports["seed0/cifarnet-bn-align"]
     assert {"expert:rgb", "expert:depth", "mode-rgbd", "mode-rgbd/switching", "late-rgbd",

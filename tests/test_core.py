@@ -11,10 +11,11 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import pytest
 import torch
 
-from adafuse.core.device import resolve_device
+from adafuse.core.device import cpu_threads, resolve_device
 from adafuse.core.errors import AdafuseError
 from adafuse.core.files import (
     atomic_write_bytes,
@@ -145,3 +146,14 @@ def test_check_resume_says_which_settings_changed(tmp_path):
                        r"different settings \(lr: 1 -> 2\)"):
         check_resume({"lr": 1, "iters": 5}, {"lr": 2, "iters": 9}, resumable={"iters"},
                      path_keys=(), path=Path(path))
+
+
+def test_cpu_threads_sets_torch_and_opencv_and_restores_both_when_the_block_raises():
+    before = (torch.get_num_threads(), cv2.getNumThreads())
+    target = max(before) + 1  # neither count is already this
+    with pytest.raises(RuntimeError, match="inside"), cpu_threads(target):
+        assert (torch.get_num_threads(), cv2.getNumThreads()) == (target, target)
+        raise RuntimeError("inside")
+    assert (torch.get_num_threads(), cv2.getNumThreads()) == before
+    with cpu_threads(None):
+        assert (torch.get_num_threads(), cv2.getNumThreads()) == before

@@ -473,7 +473,9 @@ def test_window_scores_give_the_heads_outputs_without_pooled_maps():
     for arch in ("googlenet-xxs", "cifarnet-bn-align"):
         other = build_expert(arch).head.eval()
         assert not other.scores_without_maps
-        with pytest.raises(ValueError, match="one hidden FC layer"):
+        with pytest.raises(ValueError, match="one hidden FC layer; this head has RoI"):
             other.window_scores(torch.rand(1, other.in_channels, 9, 12), [boxes])
+    with pytest.raises(ValueError, match="2 box tensors for a batch of 1"):
+        head.window_scores(fmap, [boxes, boxes])
     with pytest.raises(ValueError, match="eval"):
         head.train().window_scores(fmap, [boxes])

@@ -153,6 +153,13 @@ class SharpenedRule(FusionRule):
         return Fusion(probs=torch.stack([1 - person, person], dim=1), weights=avg.weights)
 
 
+# Late fusion's output bias b (background +b, person -b) per architecture that puts the top
+# percent of the random late head's windows above the 0.05 threshold (a logit difference of
+# -2.94) on the tiny frames: its maps' scales differ by architecture.
+LATE_BIAS = {"cifarnet-bn-align": 1.6, "cifarnet": 1.6, "googlenet-xxs": 2.5,
+             "googlenet-xxs-bn-align": 1.0, "resnet18-align": 1.7}
+
+
 def _detectors(model, *, extra_rules: bool = False) -> dict[str, FusedDetector]:
     """Every method over one model's experts: MoDE (its gate) with every box source,
     switching (the same gate), average, late fusion (a head that straddles the threshold)."""
@@ -160,8 +167,9 @@ def _detectors(model, *, extra_rules: bool = False) -> dict[str, FusedDetector]:
     c, p, _ = experts[0].feature_shape
     torch.manual_seed(7)
     late = build_fusion_head("late", arch, len(experts), c, p)
+    bias = LATE_BIAS[arch]
     with torch.no_grad():
-        late.layers[3].bias.copy_(torch.tensor([2.0, -2.0]))
+        late.layers[3].bias.copy_(torch.tensor([bias, -bias]))
     out = {}
     for source in ("gated", "posterior", mods[0]):
         out[f"mode-{source}"] = FusedDetector(experts=experts, modalities=mods, method="mode",
@@ -197,7 +205,8 @@ def _assert_same(reference, candidates):
 @pytest.mark.parametrize("arch,gate_input", [
     ("cifarnet-bn-align", "regions"), ("cifarnet-bn-align", "regions+frame"),
     ("cifarnet-bn-align", "regions+scores"), ("cifarnet", "regions"),
-    ("googlenet-xxs", "regions"), ("googlenet-xxs-bn-align", "regions")])
+    ("googlenet-xxs", "regions"), ("googlenet-xxs-bn-align", "regions"),
+    ("resnet18-align", "regions")])
 def test_every_method_on_the_candidates_equals_the_reference(tiny_data, arch, gate_input):
     model = random_model(seed=2, arch=arch, gate_input=gate_input)
     detectors = _detectors(model, extra_rules=arch == "cifarnet-bn-align")
@@ -214,12 +223,14 @@ def test_every_method_on_the_candidates_equals_the_reference(tiny_data, arch, ga
     _assert_same(runs[True], runs[False])
     if "late" in detectors:  # no late fusion without depth: no detections on 2 frames
         assert runs[False]["late"].skipped == 2
+        counts = [len(f.result.det_scores) for f in runs[False]["late"].frames]
+        assert 0 < sum(counts) < 100 * len(counts), counts  # compared, and not all saturated
     assert sum(len(f.result.det_scores) for f in runs[False]["mode-gated"].frames) > 0
 
 
 def _mask_and_every_window(pipeline, model, tiny_data):
     """The pipeline's candidate mask on the first test frame (every sensor present), the
-    frame's windows and every expert's outputs on every window."""
+    frame's windows, every expert's outputs on every window, its feature maps and size."""
     experts = pipeline.experts
     ds = MultiModalDataset(root=tiny_data, split="test", modalities=list(model.modalities))
     sample = ds[0]
@@ -229,7 +240,7 @@ def _mask_and_every_window(pipeline, model, tiny_data):
                                                               strict=True)}
         mask = pipeline.candidate_mask(fmaps, windows, dict.fromkeys(experts, True))
         outs = {m: e.score_feature_map(fmaps[m], [windows]) for m, e in experts.items()}
-    return mask, windows, outs
+    return mask, windows, outs, fmaps, sample.size
 
 
 def test_no_window_outside_the_candidates_scores_above_the_threshold(tiny_data):
@@ -237,7 +248,7 @@ def test_no_window_outside_the_candidates_scores_above_the_threshold(tiny_data):
     detectors = _detectors(model, extra_rules=False)
     experts = dict(zip(model.modalities, model.experts, strict=True))
     pipeline = RegionPipeline(experts=experts, detectors=detectors, singles=model.modalities)
-    mask, windows, outs = _mask_and_every_window(pipeline, model, tiny_data)
+    mask, windows, outs, _, _ = _mask_and_every_window(pipeline, model, tiny_data)
     with torch.no_grad():
         late = detectors["late"].fuse(list(outs.values()), [windows]).fused_probs[:, 1]
     assert 0 < int(mask.sum()) < len(windows)  # the test means something
@@ -275,7 +286,8 @@ def test_late_fusion_reads_the_table_where_the_features_are_aligned_maps(arch, t
     assert not pipeline._prefilters
 
 
-def test_googlenet_bn_candidates_come_without_every_windows_pooled_maps(tiny_data):
+def test_googlenet_bn_candidates_come_without_every_windows_pooled_maps(tiny_data,
+                                                                         monkeypatch):
     # GoogLeNet-xxs-BN-Align scores every window from per-bin maps (no window's pooled maps);
     # only its candidates are pooled, and no window outside them scores above the threshold.
     model = random_model(seed=3, arch="googlenet-xxs-bn-align")
@@ -284,11 +296,25 @@ def test_googlenet_bn_candidates_come_without_every_windows_pooled_maps(tiny_dat
                               singles=model.modalities)
     assert pipeline._map_free == set(model.modalities)
     assert RegionPipeline(experts=experts, detectors={}, candidates=False)._map_free == set()
-    mask, windows, outs = _mask_and_every_window(pipeline, model, tiny_data)
+    mask, windows, outs, fmaps, size = _mask_and_every_window(pipeline, model, tiny_data)
     above = {m: out.class_probs[:, 1] > 0.05 for m, out in outs.items()}
     assert 0 < int(mask.sum()) < len(windows) and any(bool(a.any()) for a in above.values())
     for m, a in above.items():
         assert not bool((a & ~mask).any()), m
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("every window's maps pooled")
+
+    pooled: list[int] = []
+    monkeypatch.setattr(AlignWindowTable, "pool", refuse)
+    for e in experts.values():
+        def counted(fmap, boxes, pool=e.head.pool):
+            pooled.append(sum(len(b) for b in boxes))
+            return pool(fmap, boxes)
+        monkeypatch.setattr(e.head, "pool", counted)
+    results = pipeline(fmaps, windows, size, dict.fromkeys(experts, True))
+    assert pooled == [int(mask.sum())] * len(experts)  # each expert pools the candidates once
+    assert sum(len(r.scores) for r in results.values()) > 0
 
 
 def test_the_pipeline_refuses_two_experts_for_one_modality():

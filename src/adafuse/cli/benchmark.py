@@ -91,9 +91,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--jobs", type=positive_int, default=2,
                    help="runs trained at once (the CPU threads are shared between them)")
     p.add_argument("--threads", type=positive_int, default=None,
-                   help="CPU threads of each training job and of the evaluation (default: the "
-                   "machine's cores divided by --jobs; on a machine busy with other work, "
-                   "fewer threads than that run faster)")
+                   help="CPU threads (torch and OpenCV) of each training job and of the "
+                   "evaluation (default: the machine's cores divided by --jobs for training, "
+                   "all of them for the evaluation, which runs alone after it; on a machine "
+                   "busy with other work, fewer threads run faster)")
     p.add_argument("--max-test-images", type=non_negative_int, default=0,
                    help="evaluate on at most this many evenly spaced test frames (0: all)")
     add_protocol_options(p)

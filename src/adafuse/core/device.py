@@ -1,12 +1,38 @@
-"""The one reading of a ``--device`` / ``device=`` setting."""
+"""The one reading of a ``--device`` / ``device=`` setting, and the CPU threads of a piece of
+work (torch's and OpenCV's together: flow and image decoding use OpenCV's own pool)."""
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+
+import cv2
 import torch
 
 from adafuse.core.errors import AdafuseError
 
-__all__ = ["resolve_device"]
+__all__ = ["cpu_threads", "resolve_device", "set_cpu_threads"]
+
+
+def set_cpu_threads(threads: int) -> None:
+    """torch's intra-op threads and OpenCV's threads, both ``threads`` (a worker process's
+    share of the CPU, for the rest of the process)."""
+    torch.set_num_threads(threads)
+    cv2.setNumThreads(threads)
+
+
+@contextlib.contextmanager
+def cpu_threads(threads: int | None) -> Iterator[None]:
+    """`set_cpu_threads` inside the block, both counts restored after it, also when it
+    raises; None leaves them as they are."""
+    before = (torch.get_num_threads(), cv2.getNumThreads())
+    if threads:
+        set_cpu_threads(threads)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before[0])
+        cv2.setNumThreads(before[1])
 
 
 def resolve_device(name: str, local_rank: int = 0) -> torch.device:

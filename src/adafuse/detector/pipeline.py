@@ -20,7 +20,8 @@ work in proportion to the windows that can be detected:
    (`adafuse.fusion.rules`, via `FusedDetector.fuse`), clipping, NMS, at most 100.
 
 Experts without a linear RoI Align head score every window to find their candidates: with
-one hidden FC layer on RoI Align maps (GoogLeNet-xxs-BN-Align) from per-bin maps, no window's
+one hidden FC layer on RoI Align maps (GoogLeNet-xxs-BN-Align, ResNet-18-Align) from per-bin
+maps, no window's
 pooled maps (`FastRCNNHead.window_scores`; the maps of the candidates alone are pooled in step
 2); with RoI max pooling (CifarNet, GoogLeNet-xxs) with their own modules on every distinct
 RoI. Rules not bounded by their experts (other
@@ -87,7 +88,8 @@ class FrameOutput:
 def features_are_aligned_maps(expert: FastRCNNExpert) -> bool:
     """Whether the expert's region features (what late fusion reads) are RoI Align of its
     backbone map as they are, no layer between: then late fusion's table applies to it,
-    whatever its own head does after (CifarNet-BN-Align, GoogLeNet-xxs-BN-Align)."""
+    whatever its own head does after (CifarNet-BN-Align, GoogLeNet-xxs-BN-Align,
+    ResNet-18-Align)."""
     return expert.head.pooling == "align" and isinstance(expert.head.conv, nn.Identity)
 
 
@@ -137,7 +139,8 @@ class RegionPipeline:
         self.candidates = bool(candidates)
         self._prefilters = {m: AlignPrefilter.from_head(e.head) for m, e in self.experts.items()
                             if candidates and uses_table(e)}
-        # Experts that score every window without pooled maps (step 2 pools their candidates).
+        # Experts that score every window without pooled maps (step 2 pools their candidates):
+        # GoogLeNet-xxs-BN-Align, ResNet-18-Align.
         self._map_free = {m for m, e in self.experts.items()
                           if candidates and not uses_table(e) and e.head.scores_without_maps}
         self._late_tables = {
@@ -279,11 +282,7 @@ class RegionPipeline:
         head = self.experts[m].head
         features = head.conv(head.pool(fmap, [regions]))
         clock.lap("pooling")
-        logits, deltas = scores[0][rows], scores[1][rows]
-        return ExpertOutput(distinct_features=features, class_logits=logits,
-                            class_probs=torch.softmax(logits, dim=1), box_deltas=deltas,
-                            regions_per_image=(int(regions.shape[0]),),
-                            frame_features=fmap.mean(dim=(2, 3)))
+        return _candidate_output(features, scores[0][rows], scores[1][rows], fmap)
 
     def _score_windows(self, m: str, fmap: Tensor, windows: Tensor, regions: Tensor,
                        clock: _Clock) -> ExpertOutput:
@@ -300,12 +299,7 @@ class RegionPipeline:
         clock.lap("pooling")
         features = head.conv(maps)
         hidden = head.fc(features)
-        logits = head.cls_score(hidden)
-        return ExpertOutput(distinct_features=features, class_logits=logits,
-                            class_probs=torch.softmax(logits, dim=1),
-                            box_deltas=head.bbox_pred(hidden),
-                            regions_per_image=(int(regions.shape[0]),),
-                            frame_features=fmap.mean(dim=(2, 3)))
+        return _candidate_output(features, head.cls_score(hidden), head.bbox_pred(hidden), fmap)
 
     def _fuse(self, d: FusedDetector, outputs: Mapping[str, ExpertOutput], regions: Tensor,
               image_size: tuple[int, int], present: Mapping[str, bool],
@@ -346,6 +340,16 @@ class RegionPipeline:
         clock.lap("nms")
         return FrameOutput(boxes=det.boxes, scores=det.scores, weights=det.weights,
                            frame_weights=det.frame_weights)
+
+
+def _candidate_output(features: Tensor, logits: Tensor, deltas: Tensor, fmap: Tensor
+                      ) -> ExpertOutput:
+    """An expert's `ExpertOutput` on one frame's K candidates: (K, C, P, P) maps, (K, 2)
+    logits, (K, 8) deltas, and the frame's (1, C, H', W') map for its frame features."""
+    return ExpertOutput(distinct_features=features, class_logits=logits,
+                        class_probs=torch.softmax(logits, dim=1), box_deltas=deltas,
+                        regions_per_image=(int(features.shape[0]),),
+                        frame_features=fmap.mean(dim=(2, 3)))
 
 
 class _Clock:

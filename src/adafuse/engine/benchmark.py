@@ -35,6 +35,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from adafuse.core.device import cpu_threads, set_cpu_threads
 from adafuse.core.errors import AdafuseError
 from adafuse.core.files import write_json
 from adafuse.core.settings import settings_diff
@@ -99,8 +100,9 @@ class BenchmarkConfig:
     expert_cache: bool = False
     scale: float = 1.0
     jobs: int = 2
-    # CPU threads of each training job and of the evaluation; None: the machine's cores
-    # divided by `jobs` (on a machine shared with other work, fewer is faster)
+    # CPU threads (torch and OpenCV) of each training job and of the evaluation; None: the
+    # machine's cores divided by `jobs` for training, all of them for the evaluation, which
+    # runs alone after it (on a machine shared with other work, fewer is faster)
     threads: int | None = None
     channel_fusion: bool = True
     augment: bool = True  # the experts' training augmentation (train-expert's defaults)
@@ -303,11 +305,7 @@ def _job_main(kind: str, settings: dict[str, Any], resume: bool, threads: int,
     """Entry point of a job process: train one run with ``threads`` CPU threads and send
     ("ok", seconds) or ("error", message) through ``conn``. What the run prints goes to
     RUN_DIR/train.log, not through the parent's progress bar."""
-    import cv2
-    import torch
-
-    torch.set_num_threads(threads)
-    cv2.setNumThreads(threads)
+    set_cpu_threads(threads)
     start = time.perf_counter()
     run_dir = Path(settings["out"])
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -450,7 +448,7 @@ def run_benchmark(cfg: BenchmarkConfig, *, log: Callable[[str], None] = print
     timings["train"] = time.perf_counter() - timings["train"]
     timings["evaluate"] = time.perf_counter()
     protocol = CaltechProtocol.from_record(cfg.protocol)
-    with _torch_threads(cfg.threads):
+    with cpu_threads(cfg.threads):
         reports = _evaluate_groups(cfg, root, groups, protocol, log)
     timings["evaluate"] = time.perf_counter() - timings["evaluate"]
     write_json(root / "benchmark.json", {
@@ -458,20 +456,6 @@ def run_benchmark(cfg: BenchmarkConfig, *, log: Callable[[str], None] = print
         "train_seconds": seconds})
     return BenchmarkResult(config=cfg, groups=groups, reports=reports,
                            trained=sorted(seconds), reused=reused, seconds=timings)
-
-
-@contextlib.contextmanager
-def _torch_threads(threads: int | None):
-    """torch's intra-op threads set to ``threads`` inside the block (None: unchanged)."""
-    import torch
-
-    before = torch.get_num_threads()
-    if threads:
-        torch.set_num_threads(threads)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 def _evaluate_groups(cfg: BenchmarkConfig, root: Path, groups: list[dict[str, Any]],

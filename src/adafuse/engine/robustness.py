@@ -44,6 +44,7 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
+from adafuse.core.device import set_cpu_threads
 from adafuse.core.errors import AdafuseError
 from adafuse.core.files import read_json, write_json
 from adafuse.data.annotations import load_dataset_index
@@ -138,11 +139,7 @@ def choose_frames(*, budget_s: float, cells_per_group: Sequence[int],
 
 
 def _cell_worker_init(threads: int) -> None:
-    import cv2
-    import torch
-
-    torch.set_num_threads(threads)
-    cv2.setNumThreads(threads)
+    set_cpu_threads(threads)
 
 
 def _cell_job(cell: Cell, group: BenchGroup, settings: dict[str, Any]) -> dict[str, Any]:

@@ -291,7 +291,8 @@ class FastRCNNHead(nn.Module):
     @property
     def scores_without_maps(self) -> bool:
         """Whether `window_scores` applies: RoI Align read by one hidden FC layer
-        (GoogLeNet-xxs-BN-Align), so every window's outputs need no pooled maps."""
+        (GoogLeNet-xxs-BN-Align, ResNet-18-Align), so every window's outputs need no pooled
+        maps."""
         return self.pooling == "align" and self._hidden_layer_on_maps() is not None
 
     @torch.no_grad()
@@ -303,8 +304,11 @@ class FastRCNNHead(nn.Module):
         440 MB for GoogLeNet-xxs-BN's 24k windows at 320x240) are what costs most there; a
         caller that needs maps for a few of the windows pools those alone."""
         if not self.scores_without_maps:
-            raise ValueError("window_scores needs RoI Align read by one hidden FC layer "
-                             f"(this head: pooling {self.pooling!r}, {len(self.fc)} layers)")
+            raise ValueError(f"window_scores needs RoI Align read by one hidden FC layer; this "
+                             f"head has {self._layers_after_pooling()}")
+        if len(boxes) != feature_map.shape[0]:
+            raise ValueError(f"got {len(boxes)} box tensors for a batch of "
+                             f"{feature_map.shape[0]} images")
         if self.training:
             raise ValueError("window_scores gives eval-mode outputs (no dropout); call "
                              "eval() on the head first")
@@ -328,6 +332,13 @@ class FastRCNNHead(nn.Module):
                 or not isinstance(layers[1], nn.Linear) or not isinstance(layers[2], nn.ReLU)):
             return None
         return layers[1]
+
+    def _layers_after_pooling(self) -> str:
+        """What follows pooling, in words (for errors)."""
+        hidden = sum(isinstance(m, nn.Linear) for m in self.fc)
+        conv = "" if isinstance(self.conv, nn.Identity) else "a 1x1 conv, then "
+        pooling = {"max": "RoI max pooling", "align": "RoI Align"}[self.pooling]
+        return f"{pooling}, then {conv}{hidden} hidden FC layer(s)"
 
     def _bin_maps(self, layer: nn.Linear, feature_map: Tensor) -> Tensor:
         """(K, P*P, H', W'): for each of the layer's K outputs and each bin (i, j), the 1x1
