@@ -19,15 +19,14 @@ work in proportion to the windows that can be detected:
    the fusion head once per head and kept set (MoDE and switching share a gate), the rule
    (`adafuse.fusion.rules`, via `FusedDetector.fuse`), clipping, NMS, at most 100.
 
-Experts without a linear RoI Align head score every window to find their candidates: with
-one hidden FC layer on RoI Align maps (GoogLeNet-xxs-BN-Align, ResNet-18-Align) from per-bin
-maps, no window's
-pooled maps (`FastRCNNHead.window_scores`; the maps of the candidates alone are pooled in step
-2); with RoI max pooling (CifarNet, GoogLeNet-xxs) with their own modules on every distinct
-RoI. Rules not bounded by their experts (other
-than late fusion with its table) make every method score every window: the reference path,
-which ``candidates=False`` forces for everything. Both give the
-same detections up to float32 rounding (tests/test_pipeline.py).
+Experts without a linear RoI Align head score every window to find their candidates. With
+one hidden FC layer on RoI Align maps (GoogLeNet-xxs-BN-Align, ResNet-18-Align) that layer
+comes from per-bin maps without any window's pooled maps (`FastRCNNHead.window_scores`), and
+step 2 pools the candidates' maps alone; with RoI max pooling (CifarNet, GoogLeNet-xxs) their
+own modules score every distinct RoI. Rules not bounded by their experts (other than late
+fusion with its table) make every method score every window: the reference path, which
+``candidates=False`` forces for everything. Both give the same detections up to float32
+rounding (tests/test_pipeline.py).
 
 Per-frame weights are the mean over the frame's detections; with none, over the regions some
 present expert scores above the threshold (NaN if there are none).
