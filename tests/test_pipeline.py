@@ -197,8 +197,11 @@ def _assert_same(reference, candidates):
             assert len(ra.det_scores) == len(rb.det_scores), name
             np.testing.assert_allclose(rb.det_scores, ra.det_scores, atol=1e-6, err_msg=name)
             np.testing.assert_allclose(rb.det_boxes, ra.det_boxes, atol=1e-3, err_msg=name)
-            np.testing.assert_allclose(b.det_weights, a.det_weights, atol=1e-6, err_msg=name)
-            np.testing.assert_allclose(b.frame_weights, a.frame_weights, atol=1e-6,
+            # The gate reads the candidates' maps from roi_align and the reference's from the
+            # table's products, equal up to float32 rounding; the random gate's large weights
+            # make that ~1e-6 in its softmax (ResNet-18-Align with 2 threads: 1.1e-6).
+            np.testing.assert_allclose(b.det_weights, a.det_weights, atol=1e-5, err_msg=name)
+            np.testing.assert_allclose(b.frame_weights, a.frame_weights, atol=1e-5,
                                        err_msg=name)
 
 
