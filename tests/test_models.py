@@ -10,6 +10,7 @@ from adafuse.models import (
     CifarNetBNBackbone,
     FastRCNNExpert,
     FastRCNNHead,
+    GoogLeNetXXSBNBackbone,
     UnknownArchitectureError,
     WithinChannelLRN,
     build_expert,
@@ -100,6 +101,32 @@ def test_googlenet_xxs_layer_shapes(size, arch):
     shapes = _shapes(net, GOOGLENET_LAYERS, torch.zeros(1, 3, h, w))
     for name, chw in zip(GOOGLENET_LAYERS, GOOGLENET_EXPECTED[size], strict=True):
         assert shapes[name] == (1, *chw), name
+
+
+@pytest.mark.parametrize("size", list(GOOGLENET_EXPECTED))
+def test_googlenet_xxs_bn_stride_8_keeps_inception_4a_at_pool2s_size(size):
+    # No max pool before inception 4a: its map and reduce's are inception 3b's size.
+    h, w = size
+    net = build_expert("googlenet-xxs-bn-align-s8").backbone
+    shapes = _shapes(net, GOOGLENET_LAYERS, torch.zeros(1, 3, h, w))
+    expected = GOOGLENET_EXPECTED[size][:6] + [GOOGLENET_EXPECTED[size][5],
+                                               (512, *GOOGLENET_EXPECTED[size][5][1:])]
+    for name, chw in zip(GOOGLENET_LAYERS, expected, strict=True):
+        assert shapes[name] == (1, *chw), name
+    assert net.stride == 8
+    assert net(torch.zeros(1, 3, h, w)).shape == (1, 128, *GOOGLENET_EXPECTED[size][5][1:])
+
+
+def test_googlenet_xxs_bn_strides_share_their_weights_layout():
+    s16 = build_expert("googlenet-xxs-bn-align")
+    s8 = build_expert("googlenet-xxs-bn-align-s8")
+    assert {k: v.shape for k, v in s16.state_dict().items()} == \
+        {k: v.shape for k, v in s8.state_dict().items()}
+    assert (s16.head.spatial_scale, s8.head.spatial_scale) == (1 / 16, 1 / 8)
+    # A stride-16 expert's weights load into the stride-8 network (the same names).
+    s8.load_state_dict(s16.state_dict(), strict=True)
+    with pytest.raises(ValueError, match="stride must be one of"):
+        GoogLeNetXXSBNBackbone(stride=4)
 
 
 @pytest.mark.parametrize("arch", ["googlenet-xxs", "googlenet-xxs-bn-align"])
@@ -317,13 +344,15 @@ def test_head_scale_must_match_backbone_stride():
 
 def test_unknown_architecture_names_the_choices():
     with pytest.raises(ValueError, match="'cifarnet', 'cifarnet-bn', 'cifarnet-bn-align', "
-                       "'googlenet-xxs', 'googlenet-xxs-bn-align', 'resnet18-align'") as err:
+                       "'googlenet-xxs', 'googlenet-xxs-bn-align', 'googlenet-xxs-bn-align-s8', "
+                       "'resnet18-align'") as err:
         build_expert("resnet")
     assert "resnet" in str(err.value)
     assert isinstance(err.value, UnknownArchitectureError)
     assert isinstance(err.value, AdafuseError)
     assert set(ARCHITECTURES) == {"cifarnet", "cifarnet-bn", "cifarnet-bn-align", "googlenet-xxs",
-                                  "googlenet-xxs-bn-align", "resnet18-align"}
+                                  "googlenet-xxs-bn-align", "googlenet-xxs-bn-align-s8",
+                                  "resnet18-align"}
 
 
 def test_detect_limits_and_nms():

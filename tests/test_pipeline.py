@@ -157,7 +157,8 @@ class SharpenedRule(FusionRule):
 # percent of the random late head's windows above the 0.05 threshold (a logit difference of
 # -2.94) on the tiny frames: its maps' scales differ by architecture.
 LATE_BIAS = {"cifarnet-bn-align": 1.6, "cifarnet": 1.6, "googlenet-xxs": 2.5,
-             "googlenet-xxs-bn-align": 1.0, "resnet18-align": 1.7}
+             "googlenet-xxs-bn-align": 1.0, "googlenet-xxs-bn-align-s8": 1.0,
+             "resnet18-align": 1.7}
 
 
 def _detectors(model, *, extra_rules: bool = False) -> dict[str, FusedDetector]:
@@ -209,7 +210,7 @@ def _assert_same(reference, candidates):
     ("cifarnet-bn-align", "regions"), ("cifarnet-bn-align", "regions+frame"),
     ("cifarnet-bn-align", "regions+scores"), ("cifarnet", "regions"),
     ("googlenet-xxs", "regions"), ("googlenet-xxs-bn-align", "regions"),
-    ("resnet18-align", "regions")])
+    ("googlenet-xxs-bn-align-s8", "regions"), ("resnet18-align", "regions")])
 def test_every_method_on_the_candidates_equals_the_reference(tiny_data, arch, gate_input):
     model = random_model(seed=2, arch=arch, gate_input=gate_input)
     detectors = _detectors(model, extra_rules=arch == "cifarnet-bn-align")

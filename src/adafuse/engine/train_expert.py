@@ -124,6 +124,8 @@ ARCH_SOLVER_DEFAULTS: dict[str, dict[str, float]] = {
                       "first_conv_lr_mult": 1.0},
     "googlenet-xxs-bn-align": {"weight_decay": 0.0002, "lr_step": 30000, "lr_gamma": 0.96,
                                "first_conv_lr_mult": 1.0},
+    "googlenet-xxs-bn-align-s8": {"weight_decay": 0.0002, "lr_step": 30000, "lr_gamma": 0.96,
+                                  "first_conv_lr_mult": 1.0},
     # No release setting exists for ResNet-18: GoogLeNet-xxs's, whose head it shares.
     "resnet18-align": {"weight_decay": 0.0002, "lr_step": 30000, "lr_gamma": 0.96,
                        "first_conv_lr_mult": 1.0},

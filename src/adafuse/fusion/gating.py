@@ -161,6 +161,7 @@ GATES: dict[str, type[nn.Module]] = {"cifarnet": CifarNetGate, "cifarnet-bn": Ci
                                      "cifarnet-bn-align": CifarNetGate,
                                      "googlenet-xxs": GoogLeNetGate,
                                      "googlenet-xxs-bn-align": GoogLeNetGate,
+                                     "googlenet-xxs-bn-align-s8": GoogLeNetGate,
                                      "resnet18-align": GoogLeNetGate}
 
 

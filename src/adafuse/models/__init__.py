@@ -15,11 +15,13 @@ from .expert import (
     build_cifarnet_expert,
     build_expert,
     build_googlenet_xxs_bn_align_expert,
+    build_googlenet_xxs_bn_align_s8_expert,
     build_googlenet_xxs_expert,
     build_resnet18_align_expert,
 )
 from .fast_rcnn import POOLINGS, FastRCNNHead, HeadOutput
 from .googlenet_xxs import (
+    GOOGLENET_XXS_BN_STRIDES,
     GOOGLENET_XXS_STRIDE,
     GoogLeNetXXSBackbone,
     GoogLeNetXXSBNBackbone,
@@ -38,6 +40,7 @@ from .resnet import RESNET18_STRIDE, ResNet18Backbone
 __all__ = [
     "ARCHITECTURES",
     "CIFARNET_STRIDE",
+    "GOOGLENET_XXS_BN_STRIDES",
     "GOOGLENET_XXS_STRIDE",
     "IMAGENET_SOURCES",
     "POOLINGS",
@@ -61,6 +64,7 @@ __all__ = [
     "build_cifarnet_expert",
     "build_expert",
     "build_googlenet_xxs_bn_align_expert",
+    "build_googlenet_xxs_bn_align_s8_expert",
     "build_googlenet_xxs_expert",
     "build_resnet18_align_expert",
     "fast_rcnn_loss",

@@ -296,8 +296,8 @@ def build_cifarnet_bn_align_expert(
 
 def _googlenet_head(backbone: nn.Module, fc_dropout: float, relu_dropout: float,
                     num_classes: int, pooling: str, conv_channels: int | None) -> FastRCNNHead:
-    """GoogLeNet-xxs's head: RoI pool 6x6 at 1/16 -> [conv 1x1/``conv_channels`` + ReLU] ->
-    FC 1024 + ReLU -> dropout -> class and box FC."""
+    """GoogLeNet-xxs's head: RoI pool 6x6 at 1 / the backbone's stride -> [conv
+    1x1/``conv_channels`` + ReLU] -> FC 1024 + ReLU -> dropout -> class and box FC."""
     return FastRCNNHead(
         backbone.out_channels,
         spatial_scale=1.0 / backbone.stride,
@@ -339,6 +339,20 @@ def build_googlenet_xxs_bn_align_expert(
                                                     num_classes, "align", conv_channels=None))
 
 
+def build_googlenet_xxs_bn_align_s8_expert(
+    in_channels: int = 3,
+    fc_dropout: float = 0.7,
+    relu_dropout: float = 0.0,
+    num_classes: int = 2,
+) -> FastRCNNExpert:
+    """`build_googlenet_xxs_bn_align_expert` at stride 8 (no max pool before inception 4a; the
+    same weights' names and shapes): RoI Align 6x6 at 1/8."""
+    backbone = GoogLeNetXXSBNBackbone(in_channels=in_channels, relu_dropout=relu_dropout,
+                                      stride=8)
+    return FastRCNNExpert(backbone, _googlenet_head(backbone, fc_dropout, relu_dropout,
+                                                    num_classes, "align", conv_channels=None))
+
+
 def build_resnet18_align_expert(
     in_channels: int = 3,
     fc_dropout: float = 0.7,
@@ -365,6 +379,7 @@ ARCHITECTURES: dict[str, Callable[..., FastRCNNExpert]] = {
     "cifarnet-bn-align": build_cifarnet_bn_align_expert,
     "googlenet-xxs": build_googlenet_xxs_expert,
     "googlenet-xxs-bn-align": build_googlenet_xxs_bn_align_expert,
+    "googlenet-xxs-bn-align-s8": build_googlenet_xxs_bn_align_s8_expert,
     "resnet18-align": build_resnet18_align_expert,
 }
 

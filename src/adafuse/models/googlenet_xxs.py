@@ -28,6 +28,7 @@ from torch import Tensor, nn
 from .cifarnet import CIFARNET_STRIDE
 
 __all__ = [
+    "GOOGLENET_XXS_BN_STRIDES",
     "GOOGLENET_XXS_STRIDE",
     "ConvReLU",
     "GoogLeNetXXSBNBackbone",
@@ -39,6 +40,8 @@ __all__ = [
 BN_EPS = 0.001
 
 GOOGLENET_XXS_STRIDE = CIFARNET_STRIDE
+# The strides GoogLeNetXXSBNBackbone can be built with.
+GOOGLENET_XXS_BN_STRIDES = (16, 8)
 
 
 class ConvReLU(nn.Sequential):
@@ -160,8 +163,8 @@ class GoogLeNetXXSBackbone(nn.Module):
 
 
 class GoogLeNetXXSBNBackbone(nn.Module):
-    """GoogLeNet-xxs with batch normalisation: (B, in_channels, H, W) -> (B, 128, ~H/16,
-    ~W/16).
+    """GoogLeNet-xxs with batch normalisation: (B, in_channels, H, W) -> (B, 128, ~H/s, ~W/s)
+    at stride s = 16 or 8.
 
     The layers of `GoogLeNetXXSBackbone` (the same names, kernels and widths, the 5x5 branch
     5x5), each convolution followed by BN (eps 0.001); no LRN. Normalised layers train from
@@ -176,22 +179,31 @@ class GoogLeNetXXSBNBackbone(nn.Module):
     windows at once through separable tables (the same numbers, ~20x fewer multiply-adds).
     The gate reads the same (128, 6, 6) maps per region as the paper's.
 
+    ``stride=8`` drops the max pool before inception 4a (``pool3`` becomes the identity; no
+    weight changes, so ImageNet weights map the same way), as CifarNet-BN is CifarNet with one
+    pooling less: at the default recipe's half-scale frames a 48 px person spans three cells
+    of a stride-16 map, six at stride 8 (`GOOGLENET_XXS_BN_STRIDES`).
+
     Args:
         in_channels: input channels.
         relu_dropout: dropout after every ReLU (stage 2 sets 0.1).
+        stride: 16 (the paper's layers) or 8.
 
     Attributes:
         out_channels: 128.
-        stride: 16.
+        stride: 16 or 8.
     """
 
     out_channels = 128
-    stride = GOOGLENET_XXS_STRIDE
 
-    def __init__(self, in_channels: int = 3, relu_dropout: float = 0.0) -> None:
+    def __init__(self, in_channels: int = 3, relu_dropout: float = 0.0,
+                 stride: int = GOOGLENET_XXS_STRIDE) -> None:
         super().__init__()
         if in_channels < 1:
             raise ValueError(f"in_channels must be positive, got {in_channels}")
+        if stride not in GOOGLENET_XXS_BN_STRIDES:
+            raise ValueError(f"stride must be one of {GOOGLENET_XXS_BN_STRIDES}, got {stride}")
+        self.stride = stride
         kw = {"relu_dropout": relu_dropout, "batch_norm": True}
         self.in_channels = in_channels
         self.conv1 = ConvReLU(in_channels, 64, 7, stride=2, padding=3, **kw)
@@ -201,7 +213,8 @@ class GoogLeNetXXSBNBackbone(nn.Module):
         self.pool2 = nn.MaxPool2d(3, stride=2, ceil_mode=True)
         self.inception3a = Inception(192, 64, 96, 128, 16, 32, 32, **kw)
         self.inception3b = Inception(256, 128, 128, 192, 32, 96, 64, **kw)
-        self.pool3 = nn.MaxPool2d(3, stride=2, ceil_mode=True)
+        self.pool3 = (nn.MaxPool2d(3, stride=2, ceil_mode=True) if stride == 16
+                      else nn.Identity())
         self.inception4a = Inception(480, 192, 96, 208, 16, 48, 64, **kw)
         self.reduce = ConvReLU(512, 128, 1, **kw)
         for m in self.modules():
@@ -209,7 +222,7 @@ class GoogLeNetXXSBNBackbone(nn.Module):
                 nn.init.kaiming_normal_(m.weight, mode="fan_in", nonlinearity="relu")
 
     def forward(self, x: Tensor) -> Tensor:
-        """(B, in_channels, H, W) float -> (B, 128, H', W') with H' ~= H/16."""
+        """(B, in_channels, H, W) float -> (B, 128, H', W') with H' ~= H / stride."""
         x = self.pool1(self.conv1(x))
         x = self.pool2(self.conv2(self.conv2_reduce(x)))
         x = self.inception3b(self.inception3a(x))

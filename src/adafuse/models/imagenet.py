@@ -7,7 +7,8 @@ before RoI pooling), which has no counterpart in torchvision's networks and, lik
 head, keeps its seeded initialisation (`ImageNetSource.no_counterpart`; `load_imagenet_weights`
 reports what was loaded and what was not):
 
-* ``googlenet-xxs-bn-align`` from torchvision's GoogLeNet, ``GoogLeNet_Weights.IMAGENET1K_V1``.
+* ``googlenet-xxs-bn-align`` (and its stride-8 ``-s8``) from torchvision's GoogLeNet,
+  ``GoogLeNet_Weights.IMAGENET1K_V1``.
   Its layers up to inception 4a are GoogLeNet-xxs's, each a ``BasicConv2d`` (bias-free conv,
   BN eps 0.001) as each of `GoogLeNetXXSBNBackbone`'s ``ConvReLU`` (conv ``.0``, BN ``.1``).
   Module by module (`GOOGLENET_MODULES`), in each of inception 3a, 3b and 4a::
@@ -165,6 +166,10 @@ class ImageNetSource:
 
 IMAGENET_SOURCES: dict[str, ImageNetSource] = {
     "googlenet-xxs-bn-align": ImageNetSource(
+        "GoogLeNet_Weights.IMAGENET1K_V1", (0.5, 0.5, 0.5), (0.5, 0.5, 0.5), googlenet_to_xxs,
+        first_conv="conv1.0.weight", first_norm="conv1.1"),
+    # Stride 8 drops a pooling layer, which has no weights: the same mapping.
+    "googlenet-xxs-bn-align-s8": ImageNetSource(
         "GoogLeNet_Weights.IMAGENET1K_V1", (0.5, 0.5, 0.5), (0.5, 0.5, 0.5), googlenet_to_xxs,
         first_conv="conv1.0.weight", first_norm="conv1.1"),
     "resnet18-align": ImageNetSource(
