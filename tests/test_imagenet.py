@@ -228,7 +228,8 @@ def test_unavailable_weights_say_what_why_where_and_how_to_go_without(arch, offl
     assert offline == [weights.url]  # one try at torchvision's own URL, no retries
 
 
-@pytest.mark.parametrize("arch", ["googlenet-xxs-bn-align", "resnet18-align"])
+@pytest.mark.parametrize("arch", ["googlenet-xxs-bn-align", "googlenet-xxs-bn-align-s8",
+                                  "resnet18-align"])
 def test_weights_are_read_from_torchvisions_cache(arch, offline, tv_googlenet, tv_resnet18):
     google = arch.startswith("googlenet")
     tv = (tv_googlenet if google else tv_resnet18).state_dict()
