@@ -196,7 +196,9 @@ def _assert_same(reference, candidates):
         for a, b in zip(ref.frames, new.frames, strict=True):
             ra, rb = a.result, b.result
             assert len(ra.det_scores) == len(rb.det_scores), name
-            np.testing.assert_allclose(rb.det_scores, ra.det_scores, atol=1e-6, err_msg=name)
+            # Scores: float32 rounding of the two paths' sums in another order (the stride-8
+            # GoogLeNet's FC 1024 with 2 threads: 1.3e-6).
+            np.testing.assert_allclose(rb.det_scores, ra.det_scores, atol=1e-5, err_msg=name)
             np.testing.assert_allclose(rb.det_boxes, ra.det_boxes, atol=1e-3, err_msg=name)
             # The gate reads the candidates' maps from roi_align and the reference's from the
             # table's products, equal up to float32 rounding; the random gate's large weights
