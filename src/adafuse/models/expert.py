@@ -329,12 +329,14 @@ def build_googlenet_xxs_bn_align_expert(
     fc_dropout: float = 0.7,
     relu_dropout: float = 0.0,
     num_classes: int = 2,
+    stride: int = 16,
 ) -> FastRCNNExpert:
     """GoogLeNet-xxs with batch normalisation (`GoogLeNetXXSBNBackbone`, which applies the 1x1/128
-    conv to the map before pooling) and RoI Align 6x6 instead of RoI max pooling -> FC 1024 +
-    ReLU -> dropout 0.7 -> class and box FC; the gate reads the same (128, 6, 6) maps per
-    region as the paper's."""
-    backbone = GoogLeNetXXSBNBackbone(in_channels=in_channels, relu_dropout=relu_dropout)
+    conv to the map before pooling) and RoI Align 6x6 at 1/``stride`` instead of RoI max
+    pooling -> FC 1024 + ReLU -> dropout 0.7 -> class and box FC; the gate reads the same
+    (128, 6, 6) maps per region as the paper's."""
+    backbone = GoogLeNetXXSBNBackbone(in_channels=in_channels, relu_dropout=relu_dropout,
+                                      stride=stride)
     return FastRCNNExpert(backbone, _googlenet_head(backbone, fc_dropout, relu_dropout,
                                                     num_classes, "align", conv_channels=None))
 
@@ -347,10 +349,9 @@ def build_googlenet_xxs_bn_align_s8_expert(
 ) -> FastRCNNExpert:
     """`build_googlenet_xxs_bn_align_expert` at stride 8 (no max pool before inception 4a; the
     same weights' names and shapes): RoI Align 6x6 at 1/8."""
-    backbone = GoogLeNetXXSBNBackbone(in_channels=in_channels, relu_dropout=relu_dropout,
-                                      stride=8)
-    return FastRCNNExpert(backbone, _googlenet_head(backbone, fc_dropout, relu_dropout,
-                                                    num_classes, "align", conv_channels=None))
+    return build_googlenet_xxs_bn_align_expert(in_channels=in_channels, fc_dropout=fc_dropout,
+                                               relu_dropout=relu_dropout,
+                                               num_classes=num_classes, stride=8)
 
 
 def build_resnet18_align_expert(
