@@ -10,7 +10,12 @@ is, the 90th percentile of the flow magnitude inside the box is taken. The figur
 
 * ``AUC``: the probability that a walking person's box has the larger value than a background
   box of the same frame (0.5: flow tells them apart no better than chance);
-* ``person`` and ``background``: the median of those values in pixels.
+* ``person`` and ``background``: the median of those values in pixels;
+* ``inside``: where the flow lies, the median over walking people of the share of the flow
+  magnitude summed over the person's box grown by half its width and height on each side that
+  falls inside the box itself (0.25 for flow spread evenly over the grown box; 1.0: all of
+  it on the person's current box). Flow computed from the previous frame to the current one
+  lies where the person *was*; a method whose flow lies where they are now scores higher.
 
 Standing people are left out (their flow is zero whatever the method). Meant for the train or
 val split, so that choosing a method never looks at test frames. Nothing is asserted.
@@ -57,6 +62,15 @@ def _dis(stretch: bool, sigma: float, alpha: float = 20.0, iterations: int = 5):
     return flow
 
 
+def _farneback_current(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Farneback from the current frame to the previous one, negated: the motion that brought
+    each pixel of the *current* frame where it is, so flow lies on the current silhouette."""
+    ga = cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)
+    gb = cv2.cvtColor(b, cv2.COLOR_BGR2GRAY)
+    return -cv2.calcOpticalFlowFarneback(gb, ga, None, pyr_scale=0.5, levels=4, winsize=15,
+                                         iterations=3, poly_n=5, poly_sigma=1.2, flags=0)
+
+
 # Variants tried beside the library's methods (not part of adafuse; the chosen one is added
 # to adafuse.data.flow once measured).
 VARIANTS = {
@@ -64,6 +78,7 @@ VARIANTS = {
     "dis-stretch": _dis(True, 0.0),
     "dis-stretch-blur1.5": _dis(True, 1.5),
     "dis-smooth": _dis(False, 0.0, alpha=60.0, iterations=10),
+    "farneback-current": _farneback_current,
 }
 
 
@@ -72,6 +87,18 @@ def box_statistic(magnitude: np.ndarray, box: tuple[int, int, int, int]) -> floa
     x0, y0, x1, y1 = box
     patch = magnitude[y0:y1, x0:x1]
     return float(np.percentile(patch, 90)) if patch.size else 0.0
+
+
+def inside_share(magnitude: np.ndarray, box: tuple[int, int, int, int]) -> float:
+    """Share of ``magnitude`` summed over ``box`` grown by half its size on each side (clipped
+    to the image) that lies inside ``box`` (``x0, y0, x1, y1`` pixels); NaN without flow."""
+    x0, y0, x1, y1 = box
+    w, h = x1 - x0, y1 - y0
+    height, width = magnitude.shape
+    grown = magnitude[max(0, y0 - h // 2):min(height, y1 + h // 2),
+                      max(0, x0 - w // 2):min(width, x1 + w // 2)].sum()
+    inside = magnitude[y0:y1, x0:x1].sum()
+    return float(inside / grown) if grown > 0 else float("nan")
 
 
 def background_boxes(rng: np.random.Generator, occupied: np.ndarray, w: int, h: int,
@@ -159,6 +186,7 @@ def main() -> None:
             for box, negatives in boxes:
                 for key in (condition, "all"):
                     values[method][key]["person"].append(box_statistic(magnitude, box))
+                    values[method][key]["inside"].append(inside_share(magnitude, box))
                     values[method][key]["background"].extend(
                         box_statistic(magnitude, n) for n in negatives)
 
@@ -166,14 +194,15 @@ def main() -> None:
     print(f"{args.data} split {args.split}: {len(pairs)} frame pairs, walking people and "
           "background boxes; 90th-percentile flow magnitude in a box (px)")
     print("| method | ms per pair | " + " | ".join(f"{c} AUC" for c in conditions)
-          + " | person px (all) | background px (all) |")
-    print("|---|---:|" + "---:|" * len(conditions) + "---:|---:|")
+          + " | person px (all) | background px (all) | inside (all) |")
+    print("|---|---:|" + "---:|" * len(conditions) + "---:|---:|---:|")
     for method in methods:
         v = values[method]
         cells = [f"{auc(v[c]['person'], v[c]['background']):.3f}" for c in conditions]
         print(f"| {method} | {1000 * seconds[method] / len(pairs):.0f} | " + " | ".join(cells)
               + f" | {np.median(v['all']['person']):.2f} | "
-              f"{np.median(v['all']['background']):.2f} |")
+              f"{np.median(v['all']['background']):.2f} | "
+              f"{np.nanmedian(v['all']['inside']):.3f} |")
 
 
 if __name__ == "__main__":
