@@ -323,6 +323,31 @@ def test_googlenet_bn_candidates_come_without_every_windows_pooled_maps(tiny_dat
     assert sum(len(r.scores) for r in results.values()) > 0
 
 
+
+def test_experts_alone_pool_no_candidate_maps(tiny_data, monkeypatch):
+    # An expert that is only a method alone needs its candidates' scores and boxes: their maps
+    # are never pooled, and its detections are those of the pipeline with the fused methods.
+    model = random_model(seed=3, arch="googlenet-xxs-bn-align")
+    experts = dict(zip(model.modalities, model.experts, strict=True))
+    fused = RegionPipeline(experts=experts, detectors=_detectors(model),
+                           singles=model.modalities)
+    mask, windows, _, fmaps, size = _mask_and_every_window(fused, model, tiny_data)
+    assert int(mask.sum()) > 0
+    present = dict.fromkeys(experts, True)
+    with_gates = fused(fmaps, windows, size, present)
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a candidate's maps pooled for an expert alone")
+
+    for e in experts.values():
+        monkeypatch.setattr(e.head, "pool", refuse)
+    alone = RegionPipeline(experts=experts, detectors={}, singles=model.modalities)
+    results = alone(fmaps, windows, size, present)
+    for m in model.modalities:
+        torch.testing.assert_close(results[m].scores, with_gates[m].scores)
+        torch.testing.assert_close(results[m].boxes, with_gates[m].boxes)
+    assert sum(len(r.scores) for r in results.values()) > 0
+
 def test_the_pipeline_refuses_two_experts_for_one_modality():
     model = random_model(seed=2, arch="cifarnet-bn-align")
     other = build_expert("cifarnet-bn-align")

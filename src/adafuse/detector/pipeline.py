@@ -142,6 +142,9 @@ class RegionPipeline:
         # GoogLeNet-xxs-BN-Align, ResNet-18-Align.
         self._map_free = {m for m, e in self.experts.items()
                           if candidates and not uses_table(e) and e.head.scores_without_maps}
+        # Modalities whose candidate maps a fused method reads; an expert that is only a
+        # method alone needs its candidates' scores and boxes, not their pooled maps.
+        self._maps_read = {m for d in self.detectors.values() for m in d.modalities}
         self._late_tables = {
             name: LateFusionTable(head=d.fusion_head, feature_shape=d.experts[0].feature_shape)
             for name, d in self.detectors.items()
@@ -277,9 +280,15 @@ class RegionPipeline:
                          scores: tuple[Tensor, Tensor], clock: _Clock) -> ExpertOutput:
         """Expert m's outputs on the candidate windows ``regions`` (rows ``rows`` of the
         windows) from its every-window ``scores`` (logits, deltas): only the candidates'
-        maps (what the gate reads) are pooled, by torchvision's RoI Align."""
+        maps (what the gate reads) are pooled, by torchvision's RoI Align, and only where a
+        fused method reads them: an expert alone gets (K, 0, P, P) maps. (An expert early in
+        training has nearly every window as a candidate; train-expert's validations pooled
+        them all for nothing, see benchmarks/expert_eval_stages.py.)"""
         head = self.experts[m].head
-        features = head.conv(head.pool(fmap, [regions]))
+        if m in self._maps_read:
+            features = head.conv(head.pool(fmap, [regions]))
+        else:
+            features = fmap.new_zeros((int(regions.shape[0]), 0, head.pool_size, head.pool_size))
         clock.lap("pooling")
         return _candidate_output(features, scores[0][rows], scores[1][rows], fmap)
 
