@@ -5,8 +5,8 @@
 
 For a train-expert run, and for an untrained expert of its architecture (seeded random
 weights: nearly every window scores above the 0.05 threshold, as early in training), runs the
-evaluation's region path (`adafuse.detector.RegionPipeline` with the expert alone, what
-train-expert's validation and ``adafuse evaluate`` of an expert run) on ``--frames`` evenly
+evaluation's region path (`adafuse.detector.RegionPipeline` with the expert alone, as
+train-expert's validation and ``adafuse evaluate`` of an expert run use it) on ``--frames`` evenly
 spaced frames of a split and prints seconds per frame per stage (backbone, table, heads,
 pooling, nms), the candidates per frame and the total. Times are of this machine with whatever
 else runs on it: compare the rows of one run. Nothing is asserted.

@@ -64,11 +64,9 @@ def _dis(stretch: bool, sigma: float, alpha: float = 20.0, iterations: int = 5):
 
 def _farneback_current(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Farneback from the current frame to the previous one, negated: the motion that brought
-    each pixel of the *current* frame where it is, so flow lies on the current silhouette."""
-    ga = cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)
-    gb = cv2.cvtColor(b, cv2.COLOR_BGR2GRAY)
-    return -cv2.calcOpticalFlowFarneback(gb, ga, None, pyr_scale=0.5, levels=4, winsize=15,
-                                         iterations=3, poly_n=5, poly_sigma=1.2, flags=0)
+    each pixel of the *current* frame where it is, so flow lies on the current silhouette
+    (the library's Farneback parameters, the frames swapped)."""
+    return -compute_flow(b, a, "farneback")
 
 
 # Variants tried beside the library's methods (not part of adafuse; the chosen one is added
