@@ -323,7 +323,6 @@ def test_googlenet_bn_candidates_come_without_every_windows_pooled_maps(tiny_dat
     assert sum(len(r.scores) for r in results.values()) > 0
 
 
-
 def test_experts_alone_pool_no_candidate_maps(tiny_data, monkeypatch):
     # An expert that is only a method alone needs its candidates' scores and boxes: their maps
     # are never pooled, and its detections are those of the pipeline with the fused methods.
@@ -347,6 +346,7 @@ def test_experts_alone_pool_no_candidate_maps(tiny_data, monkeypatch):
         torch.testing.assert_close(results[m].scores, with_gates[m].scores)
         torch.testing.assert_close(results[m].boxes, with_gates[m].boxes)
     assert sum(len(r.scores) for r in results.values()) > 0
+
 
 def test_the_pipeline_refuses_two_experts_for_one_modality():
     model = random_model(seed=2, arch="cifarnet-bn-align")
