@@ -599,8 +599,12 @@ def test_runs_reship_without_their_paths(tiny_data, tmp_path):
                                               out="y"), 120)((120, 160)).equal(
         from_run.proposals.build(120)((120, 160)))
     shipped = save_model(from_run, tmp_path / "shipped", name="mine",
-                         metrics={"ap_iou_0.6": {"all": 0.5}})
+                         metrics={"ap_iou_0.6": {"all": 0.5}, "eer_iou_0.4": 0.625,
+                                  "other_worlds": [{"data": "data/s1", "frames": 12,
+                                                    "ap_iou_0.6": 0.4375}]})
     assert str(tmp_path) not in (shipped / "model.json").read_text()
+    card = (shipped / "README.md").read_text()
+    assert "- eer iou 0.4: 62.5 %" in card and "| data/s1 | 12 | 43.8 |" in card
     with pytest.raises(AdafuseError, match="exists; pass --overwrite"):
         save_model(from_run, shipped)
     reloaded = load_model(shipped)

@@ -565,12 +565,20 @@ def render_card(manifest: Mapping[str, Any]) -> str:
             lines += ["| subset | AP at IoU 0.6 (%) |", "|---|---|"]
             lines += [f"| {k} | {_pct(v)} |" for k, v in ap.items()]
             lines.append("")
-        for key in ("recall_iou_0.6", "eer_iou_0.6", "ap_iou_0.4"):
+        for key in ("recall_iou_0.6", "eer_iou_0.6", "ap_iou_0.4", "eer_iou_0.4"):
             if key in metrics:
                 lines.append(f"- {key.replace('_', ' ')}: {_pct(metrics[key])} %")
         if metrics.get("command"):
             lines += ["", "Measured with:", "", "```", *metrics["command"], "```"]
         lines.append("")
+        # Test worlds of other dataset seeds: what to expect of a world it never saw.
+        other = metrics.get("other_worlds") or []
+        if other:
+            lines += ["On worlds it was not trained on (test splits of other dataset seeds):", "",
+                      "| data | frames | AP at IoU 0.6 (%) |", "|---|---|---|"]
+            lines += [f"| {w['data']} | {w['frames']} | {_pct(w['ap_iou_0.6'])} |"
+                      for w in other]
+            lines.append("")
     lines += ["## Files", "", "| file | sha256 |", "|---|---|"]
     entries: Sequence[Mapping[str, Any]] = list(manifest["experts"])
     if manifest.get("fusion_head"):
