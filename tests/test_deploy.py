@@ -435,12 +435,15 @@ def test_detector_is_exported_lazily():
 
 EXPECTED_AP = {"mode-rgbd-cifarnet": 77.0, "cifarnet-rgb": 62.1, "cifarnet-depth": 67.5,
                "channel-rgbd-cifarnet": 75.7}
+# Trained on the hallway preset (RGB-D People's set-up) by one `adafuse benchmark` run.
+HALLWAY_AP = {"mode-rgbdof-hallway": 66.7, "hallway-depth": 60.0, "hallway-flow": 37.7,
+              "hallway-rgb": 56.2}
 
 
 def test_shipped_models_load_and_carry_their_cards(tiny_data):
-    assert set(EXPECTED_AP) <= set(zoo_names())
+    assert set(EXPECTED_AP) | set(HALLWAY_AP) == set(zoo_names())
     total = sum(p.stat().st_size for p in zoo_dir().rglob("*") if p.is_file())
-    assert total < 5e6
+    assert total < 10e6  # the installed package stays small: a CifarNet expert is 0.5 MB
     models = {}
     for name, ap in EXPECTED_AP.items():
         model = load_model(name)
@@ -461,6 +464,33 @@ def test_shipped_models_load_and_carry_their_cards(tiny_data):
     rgb, depth = read_frame(tiny_data, rec)
     result = Detector(model=mode, color_order="bgr")(rgb, depth)
     assert np.allclose(result.weights.sum(axis=1), 1, atol=1e-5)
+
+
+def test_shipped_hallway_models_are_one_benchmark_run_with_their_cards(tiny_data):
+    models = {}
+    for name, ap in HALLWAY_AP.items():
+        models[name] = load_model(name)
+        manifest = json.loads((zoo_dir() / name / "model.json").read_text())
+        assert round(100 * manifest["metrics"]["ap_iou_0.6"]["all"], 1) == ap
+        card = (zoo_dir() / name / "README.md").read_text()
+        assert f"| all | {ap} |" in card and "--preset hallway --seed 0" in card
+        assert "--expert-iters 6000" in card and "other dataset seeds" in card
+        assert "/tmp" not in json.dumps(manifest)
+    mode = models["mode-rgbdof-hallway"]
+    assert mode.method == "mode" and mode.modalities == ("depth", "flow", "rgb")
+    # Trained on Farneback flow: read back as Farneback wherever auto would resolve otherwise.
+    assert mode.flow.method == models["hallway-flow"].flow.method == "farneback"
+    for k, modality in enumerate(mode.modalities):
+        a = mode.experts[k].state_dict()
+        b = models[f"hallway-{modality}"].experts[0].state_dict()
+        assert all(torch.equal(a[t], b[t]) for t in a)
+    # A stream of two frames: the first gets zero flow, the second flow from the first.
+    images = json.loads((tiny_data / "annotations.json").read_text())["images"][:2]
+    detector = Detector(model=mode, color_order="bgr")
+    for rec in images:
+        result = detector(*read_frame(tiny_data, rec))
+        assert result.weights.shape[1] == 3
+        assert np.allclose(result.weights.sum(axis=1), 1, atol=1e-5)
 
 
 def test_a_shipped_expert_becomes_a_run_that_stage_2_can_train_on(tmp_path):
@@ -601,10 +631,12 @@ def test_runs_reship_without_their_paths(tiny_data, tmp_path):
     shipped = save_model(from_run, tmp_path / "shipped", name="mine",
                          metrics={"ap_iou_0.6": {"all": 0.5}, "eer_iou_0.4": 0.625,
                                   "other_worlds": [{"data": "data/s1", "frames": 12,
-                                                    "ap_iou_0.6": 0.4375}]})
+                                                    "ap_iou_0.6": 0.4375,
+                                                    "command": "adafuse evaluate x"}]})
     assert str(tmp_path) not in (shipped / "model.json").read_text()
     card = (shipped / "README.md").read_text()
     assert "- eer iou 0.4: 62.5 %" in card and "| data/s1 | 12 | 43.8 |" in card
+    assert "adafuse evaluate x\n```" in card
     with pytest.raises(AdafuseError, match="exists; pass --overwrite"):
         save_model(from_run, shipped)
     reloaded = load_model(shipped)

@@ -578,6 +578,9 @@ def render_card(manifest: Mapping[str, Any]) -> str:
                       "| data | frames | AP at IoU 0.6 (%) |", "|---|---|---|"]
             lines += [f"| {w['data']} | {w['frames']} | {_pct(w['ap_iou_0.6'])} |"
                       for w in other]
+            commands = [w["command"] for w in other if w.get("command")]
+            if commands:
+                lines += ["", "Measured with:", "", "```", *commands, "```"]
             lines.append("")
     lines += ["## Files", "", "| file | sha256 |", "|---|---|"]
     entries: Sequence[Mapping[str, Any]] = list(manifest["experts"])
