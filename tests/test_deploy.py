@@ -484,7 +484,7 @@ def test_shipped_hallway_models_are_one_benchmark_run_with_their_cards(tiny_data
         a = mode.experts[k].state_dict()
         b = models[f"hallway-{modality}"].experts[0].state_dict()
         assert all(torch.equal(a[t], b[t]) for t in a)
-    # A stream of two frames: the first gets zero flow, the second flow from the first.
+    # The mixture runs on a stream: the first frame's flow is zero, the next one's is computed.
     images = json.loads((tiny_data / "annotations.json").read_text())["images"][:2]
     detector = Detector(model=mode, color_order="bgr")
     for rec in images:
