@@ -475,7 +475,10 @@ def test_shipped_hallway_models_are_one_benchmark_run_with_their_cards(tiny_data
         card = (zoo_dir() / name / "README.md").read_text()
         assert f"| all | {ap} |" in card and "--preset hallway --seed 0" in card
         assert "--expert-iters 6000" in card and "other dataset seeds" in card
-        assert "/tmp" not in json.dumps(manifest)
+        assert "/tmp" not in json.dumps(manifest) and "/work/" not in json.dumps(manifest)
+        if name.startswith("hallway-"):  # stands in for its run (write_expert_run)
+            assert manifest["training"]["config"]["iters"] == 6000
+            assert manifest["training"]["config"]["modality"] == name.removeprefix("hallway-")
     mode = models["mode-rgbdof-hallway"]
     assert mode.method == "mode" and mode.modalities == ("depth", "flow", "rgb")
     # Trained on Farneback flow: read back as Farneback wherever auto would resolve otherwise.
@@ -637,6 +640,10 @@ def test_runs_reship_without_their_paths(tiny_data, tmp_path):
     card = (shipped / "README.md").read_text()
     assert "- eer iou 0.4: 62.5 %" in card and "| data/s1 | 12 | 43.8 |" in card
     assert "adafuse evaluate x\n```" in card
+    # Commands given for the card keep an expert run's resolved config (write_expert_run).
+    expert = save_model(load_model(runs["depth"]), tmp_path / "depth", training={"seed": 0})
+    recorded = json.loads((expert / "model.json").read_text())["training"]
+    assert recorded["seed"] == 0 and recorded["config"]["modality"] == "depth"
     with pytest.raises(AdafuseError, match="exists; pass --overwrite"):
         save_model(from_run, shipped)
     reloaded = load_model(shipped)

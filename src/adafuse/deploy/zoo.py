@@ -499,8 +499,13 @@ def save_model(model: ShippedModel, folder: str | os.PathLike[str], *,
         manifest["fusion_head"] = {"file": FUSION_HEAD_FILE, "sha256": _sha256(data)}
         if model.method in ("mode", "switching"):
             manifest["fusion_head"]["gate_input"] = gate_input_of(model.fusion_head)
+    recorded = model.info.get("training") or {}
     if training is None:
-        training = model.info.get("training")
+        training = recorded
+    elif "config" in recorded and "config" not in training:
+        # An expert's resolved config lets the copy stand in for its run (write_expert_run);
+        # commands and notes given for the card must not drop it.
+        training = {**training, "config": recorded["config"]}
     if training:
         manifest["training"] = dict(training)
     if metrics:
