@@ -27,6 +27,8 @@ import statistics
 import sys
 from pathlib import Path
 
+from dataset_seeds import mean_std
+
 # (paper's input, paper's method, our input, our method, AP, recall, EER) at IoU 0.6
 PAPER_TABLE_I = [
     ("Depth", "CifarNet", "D", "expert", 78.0, 88.0, 84.5),
@@ -78,14 +80,6 @@ def keyed_rows(results: dict, arch: str | None = None) -> dict[tuple[str, str], 
     if arch is None and rows:
         arch = rows[0]["arch"]
     return {(r["input"], r["method"]): r for r in rows if r["arch"] == arch}
-
-
-def mean_std(values: list[float]) -> str:
-    if not values:
-        return "n/a"
-    if len(values) == 1:
-        return f"{values[0]:.1f}"
-    return f"{statistics.mean(values):.1f} ± {statistics.stdev(values):.1f}"
 
 
 def _mean(values: list[float | None]) -> str:
